@@ -59,6 +59,14 @@ class CommandCheck(NamedTuple):
         return not self.reason
 
 
+_new_tuple = tuple.__new__  # a named tuple without its keyword-handling __new__ (one verdict per received command)
+_LENGTH = CommandCheck(None, Fault.LENGTH)
+_CRC = CommandCheck(None, Fault.CRC)
+_RANGE = CommandCheck(None, Fault.RANGE)
+_STALE = CommandCheck(None, Fault.STALE)
+_ALIVE = CommandCheck(None, Fault.ALIVE)
+
+
 class CommandChecker:
     """Judges COMMAND frames for one node id and session, in the order length, crc, layout, range, stale, alive.
 
@@ -118,34 +126,36 @@ class CommandChecker:
 
     def check(self, data: bytes | bytearray | memoryview, *, advance: bool = True) -> CommandCheck:
         if len(data) != DLC:
-            return CommandCheck(None, Fault.LENGTH)
-        cmd = Command._make(_COMMAND.unpack(data))
+            return _LENGTH
+        fields = _COMMAND.unpack(data)
+        dac1, dac2, seq_echo, flags, alive, crc = fields
         state = self._seed
         table = TABLE
         for byte in data[:7]:
             state = table[state ^ byte]
-        if state ^ XOROUT != cmd.crc:
-            return CommandCheck(None, Fault.CRC)
-        if cmd.flags & ~FLAGS_KNOWN:
-            return CommandCheck(None, Fault.LENGTH)
-        if not (DAC_MIN <= cmd.dac1 <= DAC_MAX and DAC_MIN <= cmd.dac2 <= DAC_MAX):
-            return CommandCheck(None, Fault.RANGE)
-        if self.freshness and cmd.flags and not fresh_ok(self.latest_seq, cmd.seq_echo):
+        if state ^ XOROUT != crc:
+            return _CRC
+        if flags & ~FLAGS_KNOWN:
+            return _LENGTH
+        if not (DAC_MIN <= dac1 <= DAC_MAX and DAC_MIN <= dac2 <= DAC_MAX):
+            return _RANGE
+        if self.freshness and flags and not fresh_ok(self.latest_seq, seq_echo):
             # a plain disable (no flag) is fresh-exempt: it only takes torque away. A late command is authentic (its
             # crc covers the session): its alive counter still moves the window forward, so that a controller that
             # fell behind is not locked out by the alive rule once it is on time again
-            if advance and not cmd.flags & FAULT_RESET and alive_ok(self.last_alive, cmd.alive):
-                self.last_alive = cmd.alive
-            return CommandCheck(None, Fault.STALE)
-        if cmd.flags & FAULT_RESET:
+            if advance and not flags & FAULT_RESET and alive_ok(self.last_alive, alive):
+                self.last_alive = alive
+            return _STALE
+        if flags & FAULT_RESET:
             if advance:
                 self.last_alive = None
-            return CommandCheck(cmd, Fault.NONE)
-        if not alive_ok(self.last_alive, cmd.alive):
-            return CommandCheck(None, Fault.ALIVE)
-        if advance:
-            self.last_alive = cmd.alive
-        return CommandCheck(cmd, Fault.NONE)
+        else:
+            last = self.last_alive
+            if last is not None and not 1 <= (alive - last) & 0xFF <= ALIVE_MAX_STEP:  # alive_ok, inlined (per frame)
+                return _ALIVE
+            if advance:
+                self.last_alive = alive
+        return _new_tuple(CommandCheck, (_new_tuple(Command, fields), Fault.NONE))
 
 
 def check_command(

@@ -123,6 +123,7 @@ class Status(NamedTuple):
     version: int
 
 
+_new_tuple = tuple.__new__
 _FEEDBACK = struct.Struct("<iI")  # count; period (low 24 bits) | seq << 24
 _COMMAND = struct.Struct("<hhBBBB")
 _COMMAND_BODY = struct.Struct("<hhBBB")
@@ -147,7 +148,7 @@ def decode_feedback(data: bytes | bytearray) -> Feedback:
     period = rest & 0xFFFFFF
     if period & 0x800000:
         period -= 0x1000000
-    return Feedback(count, period, rest >> 24)
+    return _new_tuple(Feedback, (count, period, rest >> 24))  # Feedback(...) without its keyword handling
 
 
 @functools.lru_cache(maxsize=256)

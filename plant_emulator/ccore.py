@@ -31,7 +31,7 @@ from typing import Any
 import firmware_proto
 from firmware_proto.frames import DriveState, Fault
 
-from .drive import FAULT_CAUSES, SNAPSHOT_WORDS, U32, Capture, CoreConfig, Event, Hal
+from .drive import FAULT_CAUSES, SNAPSHOT_WORDS, U32, Capture, CoreConfig, Hal
 
 log = logging.getLogger(__name__)
 
@@ -251,25 +251,25 @@ class CDriveCore:
             raise error
 
     # --- entry points -----------------------------------------------------------------------------------------
-    def poll(self) -> Event:
+    def poll(self) -> int:
         self._enter()
         events = self._lib.dn_poll(self._core)
         self._raise_pending()
-        return Event(events)
+        return int(events)
 
-    def on_frame(self, can_id: int, extended: bool, remote: bool, data: bytes | bytearray) -> Event:
+    def on_frame(self, can_id: int, extended: bool, remote: bool, data: bytes | bytearray) -> int:
         raw = bytes(data)
         self._enter()
         events = self._lib.dn_on_frame(self._core, can_id & U32, extended, remote, raw, len(raw))
         self._raise_pending()
-        return Event(events)
+        return int(events)
 
-    def on_command(self, data: bytes | bytearray) -> Event:
+    def on_command(self, data: bytes | bytearray) -> int:
         raw = bytes(data)
         self._enter()
         events = self._lib.dn_on_command(self._core, raw, len(raw))
         self._raise_pending()
-        return Event(events)
+        return int(events)
 
     def wake_in(self, now: int) -> int:
         return int(self._lib.dn_wake_in(self._core, now & U32))

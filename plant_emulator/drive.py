@@ -6,8 +6,8 @@ same seeded random streams and hold them identical, frame by frame and state by 
 change here is a change there (and a protocol change is a new version, docs/PROTOCOL.md).
 
 Pure: the hardware is a :class:`Hal` (time base, captures, DACs, CAN send, a random source); CAN receive is fed in
-by :meth:`DriveCore.on_frame` / :meth:`DriveCore.on_command`. Every entry point returns the :class:`Event` s it
-caused. All arithmetic is the C core's: 32-bit ticks of the tach clock, wrapping, compared modulo 2^32.
+by :meth:`DriveCore.on_frame` / :meth:`DriveCore.on_command`. Every entry point returns the :class:`Event` bits it
+caused, as a plain int. All arithmetic is the C core's: 32-bit ticks of the tach clock, wrapping, compared modulo 2^32.
 
 Rules (wire contract v2, PROTOCOL.md):
 
@@ -103,6 +103,22 @@ class Event(enum.IntFlag):
     TIMEOUT = 0x0100  # lockstep: no answer for timeout_ticks: FAULT; the run is over
     WATCHDOG = 0x0200  # the watchdog tripped
     NOT_OURS = 0x0400  # on_frame: not this node's COMMAND data frame
+
+
+# The cores return plain ints of these bits: IntFlag's | and & build enum members (~1 us each on the emulator's
+# per-sample path); an int compares equal to its Event and tests with ``&`` alike.
+_EV_NONE = int(Event.NONE)
+_EV_SERVED = int(Event.SERVED)
+_EV_REPEATED = int(Event.REPEATED)
+_EV_APPLIED = int(Event.APPLIED)
+_EV_REJECTED = int(Event.REJECTED)
+_EV_IGNORED = int(Event.IGNORED)
+_EV_STATE = int(Event.STATE)
+_EV_SLIP = int(Event.SLIP)
+_EV_DONE = int(Event.DONE)
+_EV_TIMEOUT = int(Event.TIMEOUT)
+_EV_WATCHDOG = int(Event.WATCHDOG)
+_EV_NOT_OURS = int(Event.NOT_OURS)
 
 
 class CoreConfigError(ValueError):
@@ -371,10 +387,10 @@ class DriveCore:
         return self._state is not before
 
     # --- one sample -------------------------------------------------------------------------------------------
-    def _serve(self, k: int) -> Event:
+    def _serve(self, k: int) -> int:
         """Drive time k*T: watchdog, captures, STATUS when due, FEEDBACK_J1, J2."""
         cfg = self.config
-        events = Event.SERVED
+        events = _EV_SERVED
         k &= U32
         t = self._drive_time(k, 0)
         changed = False
@@ -382,7 +398,7 @@ class DriveCore:
             self._force_fault(int(Fault.WATCHDOG))
             self._write_dac(k, 0)
             changed = True
-            events |= Event.WATCHDOG | Event.STATE
+            events |= _EV_WATCHDOG | _EV_STATE
         cap = self.hal.capture(k, 0)
         status_due = changed
         if _reached(t, self.next_status):
@@ -406,18 +422,18 @@ class DriveCore:
         return events
 
     # --- entry points -----------------------------------------------------------------------------------------
-    def poll(self) -> Event:
+    def poll(self) -> int:
         """Serve a due sample (free-run) or sample 0 / a repeat / the timeout (lockstep)."""
         now = self.hal.now() & U32
         return self._poll_lockstep(now) if self.lockstep else self._poll_free_run(now)
 
-    def _poll_free_run(self, now: int) -> Event:
+    def _poll_free_run(self, now: int) -> int:
         if not self.started:
             self.started = True
             self.deadline = now
         if not _reached(now, self.deadline):
-            return Event.NONE
-        events = Event.NONE
+            return _EV_NONE
+        events = _EV_NONE
         k = 0 if self.served == 0 else (self.sample + 1) & U32
         late = (now - self.deadline) & U32
         if late > self.slip_ticks:
@@ -425,12 +441,12 @@ class DriveCore:
             self.overruns = min(U32, self.overruns + late // self.config.period_ticks)
             self.slips += 1
             self.deadline = now
-            events |= Event.SLIP
+            events |= _EV_SLIP
         events |= self._serve(k)
         self.deadline = (self.deadline + self.config.period_ticks) & U32
         return events
 
-    def _poll_lockstep(self, now: int) -> Event:
+    def _poll_lockstep(self, now: int) -> int:
         cfg = self.config
         if not self.started:
             self.started = True
@@ -438,8 +454,8 @@ class DriveCore:
             self.sent = self.progress = self.last_call = now
             return events
         if self.finished:
-            return Event.NONE
-        events = Event.NONE
+            return _EV_NONE
+        events = _EV_NONE
         gap = (now - self.last_call) & U32
         self.last_call = now
         if gap > cfg.repeat_ticks:
@@ -447,11 +463,11 @@ class DriveCore:
             # pause of this node, not the controller's silence; it does not count toward the timeout.
             self.progress = (self.progress + gap - cfg.repeat_ticks) & U32
             self.slips += 1
-            events |= Event.SLIP
+            events |= _EV_SLIP
         if (now - self.progress) & U32 >= cfg.timeout_ticks:
-            events |= Event.TIMEOUT
+            events |= _EV_TIMEOUT
             if self._state is not DriveState.FAULT:
-                events |= Event.STATE
+                events |= _EV_STATE
             self._force_fault(int(Fault.WATCHDOG))
             self._write_dac(self.sample, 0)
             self._send_status()
@@ -462,7 +478,7 @@ class DriveCore:
             self.hal.send(self.id_j1, self.feedback[0])
             self.hal.send(self.id_j2, self.feedback[1])
             self.sent = now
-            events |= Event.REPEATED
+            events |= _EV_REPEATED
         return events
 
     def wake_in(self, now: int) -> int:
@@ -481,27 +497,27 @@ class DriveCore:
         to_timeout = 0 if _reached(now, at_timeout) else (at_timeout - now) & U32
         return min(to_repeat, to_timeout)
 
-    def on_frame(self, can_id: int, extended: bool, remote: bool, data: bytes | bytearray) -> Event:
+    def on_frame(self, can_id: int, extended: bool, remote: bool, data: bytes | bytearray) -> int:
         """Any received frame: judged if it is this node's COMMAND data frame, else NOT_OURS."""
         if extended or remote or can_id != self.id_command:
-            return Event.NOT_OURS
+            return _EV_NOT_OURS
         return self.on_command(data)
 
-    def on_command(self, data: bytes | bytearray) -> Event:
+    def on_command(self, data: bytes | bytearray) -> int:
         """A received data frame with this node's COMMAND id (any length)."""
         if self.finished:
-            return Event.NONE
+            return _EV_NONE
         now = self.hal.now() & U32
         if self.lockstep and self.started:
             self.last_call = now  # the node is running (see _poll_lockstep)
         check = self.checker.check(data)
         if check.command is None:
             self._reject(int(check.reason))
-            return Event.REJECTED
+            return _EV_REJECTED
         data = bytes(data)
         return self._command_lockstep(data, now) if self.lockstep else self._command_free_run(data, now)
 
-    def _command_free_run(self, data: bytes, now: int) -> Event:
+    def _command_free_run(self, data: bytes, now: int) -> int:
         # The command acts from the instant it was read, inside the current sample interval, never before a time
         # already handed out (drive time only moves forward).
         period = self.config.period_ticks
@@ -512,24 +528,24 @@ class DriveCore:
             offset = min(offset, period)
             offset = max(offset, self.offset)
             self.offset = offset
-        events = Event.APPLIED
+        events = _EV_APPLIED
         if self._apply(data, self.sample, offset):
             self._send_status()
-            events |= Event.STATE
+            events |= _EV_STATE
         return events
 
-    def _command_lockstep(self, data: bytes, now: int) -> Event:
+    def _command_lockstep(self, data: bytes, now: int) -> int:
         cfg = self.config
         if data[4] != self.sample & 0xFF or self.served == 0:
             self.ignored += 1  # valid, but not the sample awaited: no effect, no fault; its alive counter was taken
-            return Event.IGNORED
-        events = Event.APPLIED
+            return _EV_IGNORED
+        events = _EV_APPLIED
         if self._apply(data, self.sample, cfg.delay_ticks):
             self._send_status()
-            events |= Event.STATE
+            events |= _EV_STATE
         if cfg.last_sample != NO_LAST_SAMPLE and self.sample >= cfg.last_sample:
             self.finished = True
-            return events | Event.DONE
+            return events | _EV_DONE
         events |= self._serve(self.sample + 1)
         self.sent = self.progress = now
         return events

@@ -59,6 +59,9 @@ from .physics import Plant, PlantConfig, lumped_disturbance
 from .sensors import JointSensor, Sensors, wrap_int32
 
 log = logging.getLogger(__name__)
+_new_tuple = tuple.__new__  # a named tuple without its keyword-handling __new__ (three per served sample)
+_NOTED = int(Event.REJECTED | Event.WATCHDOG | Event.SLIP | Event.TIMEOUT | Event.DONE)
+"""The core's events :meth:`DriveNode._note` acts on."""
 
 QUEUED_PER_PASS = 8
 """Frames taken without waiting between two polls of a core that has work due (:meth:`DriveNode._serve_until`):
@@ -255,8 +258,8 @@ class NodeCore(Protocol):
     @property
     def sample(self) -> int: ...
 
-    def poll(self) -> Event: ...
-    def on_command(self, data: bytes | bytearray) -> Event: ...
+    def poll(self) -> int: ...  # Event bits
+    def on_command(self, data: bytes | bytearray) -> int: ...
     def wake_in(self, now: int) -> int: ...
     def status_data(self) -> bytes: ...
     def snapshot(self) -> tuple[int, ...]: ...
@@ -273,8 +276,8 @@ def make_core(kind: CoreKind, config: CoreConfig, hal: DriveNode) -> NodeCore:
 
 def joint_capture(sensor: JointSensor) -> JointCapture:
     """What a board's capture registers hold for one joint: the sensors' counter and edge latches, in 32 bits."""
-    return JointCapture(wrap_int32(sensor.count), sensor.edges & U32, sensor.last_tick & U32,
-                        sensor.prev_tick & U32, sensor.last_dir, sensor.prev_dir)
+    return _new_tuple(JointCapture, (wrap_int32(sensor.count), sensor.edges & U32, sensor.last_tick & U32,
+                                     sensor.prev_tick & U32, sensor.last_dir, sensor.prev_dir))
 
 
 class DriveNode:
@@ -327,7 +330,7 @@ class DriveNode:
             d = self.drive
             self._pending = (sample, int(d.state), d.rejected) if self.on_sample is not None else (sample, 0, 0)
         a, b = self.sensors.joints
-        return Capture(self.sensors.tick(t) & U32, joint_capture(a), joint_capture(b))
+        return _new_tuple(Capture, (self.sensors.tick(t) & U32, joint_capture(a), joint_capture(b)))
 
     def dac(self, code1: int, code2: int, sample: int, offset: int) -> None:
         self._advance(self._drive_time_s(sample, offset))
@@ -411,8 +414,10 @@ class DriveNode:
         if self.on_sample is not None:
             self.on_sample(TelemetrySample(k, row, state, rejected))
 
-    def _note(self, events: Event) -> EndReason | None:
+    def _note(self, events: int) -> EndReason | None:
         """Log what the core did (each kind once; the summary counts them); the end of the run, if it ended."""
+        if not events & _NOTED:  # the common case: served, applied, repeated, ignored
+            return None
         if events & Event.REJECTED:
             reason = self.drive.last_reason
             self._once(f"reject-{int(reason)}", logging.WARNING, "command rejected: %s", reason.describe())

@@ -134,7 +134,7 @@ def start(config: CoreConfig, init_random: int) -> tuple[DriveCore, ScriptedHal,
     return core, hal, log
 
 
-def run_step(core: DriveCore, hal: ScriptedHal, step: Step, log: bytearray) -> Event:
+def run_step(core: DriveCore, hal: ScriptedHal, step: Step, log: bytearray) -> int:
     hal.begin(step)
     if step.op == OP_POLL:
         events = core.poll()
@@ -408,7 +408,7 @@ def generate_segment(rng: random.Random, mode: CoreMode, max_steps: int) -> Segm
         events = run_step(core, hal, step, log)
         world.observe(hal.sent)
         for event in Event:
-            if event and event in events:
+            if event and events & event:
                 segment.events[event.name or ""] += 1
         if events & Event.REJECTED:
             segment.events[f"rejected: {core.last_reason.name}"] += 1

@@ -7,9 +7,11 @@ import os
 import socket
 
 import can
+from can.interfaces.udp_multicast import UdpMulticastBus
 from conftest import free_udp_port
 
 from hil.rig.buses import RCVBUF_BYTES, open_bus, receive_only
+from hil.rig.udpframing import FastUdpMulticastBus
 
 
 def _multicast_if(bus: can.BusABC) -> str:
@@ -24,7 +26,8 @@ def test_open_bus_pins_udp_multicast_to_loopback_and_enlarges_the_receive_buffer
     ns = argparse.Namespace(bus_kwargs={"port": free_udp_port()})
     bus = open_bus(ns)
     try:
-        assert type(bus).__name__ == "UdpMulticastBus"
+        assert isinstance(bus, UdpMulticastBus)
+        assert type(bus) is FastUdpMulticastBus  # python-can's framing through hil.rig.udpframing's codec
         assert _multicast_if(bus) == "127.0.0.1"  # frames never leave the host through the default route
         sock = socket.socket(fileno=os.dup(bus.fileno()))
         try:

@@ -291,7 +291,7 @@ def test_a_pause_of_the_node_slips_counts_overruns_and_the_watchdog_counts_drive
     # the controller: a silent one trips at sample 21, as with no pause (no fresh window at the slip either)
     assert bench.hal.captured[-1] == (2, 0)
     served = [bench.sample() for _ in range(19)]  # samples 3..21
-    assert Event.WATCHDOG not in served[17] and Event.WATCHDOG in served[18]
+    assert not served[17] & Event.WATCHDOG and served[18] & Event.WATCHDOG
 
 
 def test_lockstep_serves_on_answers_repeats_and_times_out(drive_core: str) -> None:
@@ -329,7 +329,7 @@ def test_lockstep_a_pause_of_the_node_is_not_the_controllers_silence(drive_core:
     bench.hal.now_ticks += 100_000
     assert bench.core.poll() == Event.SLIP | Event.REPEATED and bench.core.state is DriveState.DISABLED
     polls = []
-    while not polls or Event.TIMEOUT not in polls[-1]:
+    while not polls or not polls[-1] & Event.TIMEOUT:
         bench.hal.now_ticks += bench.core.wake_in(bench.hal.now_ticks)
         polls.append(bench.core.poll())
     assert polls == [Event.REPEATED, Event.REPEATED, Event.TIMEOUT | Event.STATE]  # 1, 2, 2.5 ms after the stall

@@ -113,14 +113,26 @@ def _pin_to_loopback(sock: socket.socket, group: str | None) -> None:
     log.info("udp_multicast group %s pinned to the loopback interface", group)
 
 
+def is_udp_multicast(bus: can.BusABC) -> bool:
+    """python-can's udp_multicast bus (or :class:`hil.rig.udpframing.FastUdpMulticastBus`, which is one)."""
+    return type(bus).__name__ in ("UdpMulticastBus", "FastUdpMulticastBus")  # no import of the interface for others
+
+
 def tune_bus(bus: can.BusABC, rcvbuf_bytes: int = RCVBUF_BYTES) -> int | None:
     """Raise a udp_multicast bus's socket receive buffer; returns the size the kernel reports (None: not a socket bus).
+
+    It also gives the bus :mod:`hil.rig.udpframing`'s codec of python-can's framing (the same bytes on the wire;
+    ``HIL_UDP_FRAMING=msgpack`` in the environment keeps python-can's own).
 
     SO_RCVBUFFORCE (root only) ignores net.core.rmem_max; without root SO_RCVBUF is capped by it, so the size
     actually obtained is logged.
     """
-    if type(bus).__name__ != "UdpMulticastBus":
+    if not is_udp_multicast(bus):
         return None
+    if os.environ.get("HIL_UDP_FRAMING", "fast").lower() != "msgpack":
+        from hil.rig.udpframing import adopt
+
+        adopt(bus)  # python-can's framing, byte for byte, at a third of the cost per frame
     try:
         fd = bus.fileno()
     except (NotImplementedError, OSError):
@@ -221,7 +233,7 @@ def udp_kernel_filter(bus: can.BusABC, *, accept: tuple[int, ...] | None = None,
     emulator reads back its own J1 and J2, the controller its own COMMAND. In the kernel they cost nothing. Other
     buses, other OSes: nothing happens (False); the software filter stays the rule either way.
     """
-    if type(bus).__name__ != "UdpMulticastBus" or not sys.platform.startswith("linux") or not (accept or drop):
+    if not is_udp_multicast(bus) or not sys.platform.startswith("linux") or not (accept or drop):
         return False
     try:
         fd = bus.fileno()
