@@ -195,7 +195,7 @@ class EmulatorSpec:
         return [*words, *self.extra]
 
 
-_PRELOAD = ("plant_emulator.cli",)
+_PRELOAD = ("plant_emulator.cli", "can.interfaces.udp_multicast", "hil.rig.udpframing")
 """What the fork server imports once, so that a preloaded child starts with it imported."""
 
 

@@ -7,6 +7,7 @@ plugin package is found exactly as they are.
 
 from __future__ import annotations
 
+import functools
 import importlib
 import importlib.metadata
 import importlib.util
@@ -33,8 +34,15 @@ class Resolved:
 
 def registered(group: str) -> dict[str, importlib.metadata.EntryPoint]:
     """The names an entry-point group offers, sorted."""
+    return dict(_scan(group))
+
+
+@functools.lru_cache(maxsize=None)
+def _scan(group: str) -> tuple[tuple[str, importlib.metadata.EntryPoint], ...]:
+    # Once per process and group: reading every installed distribution's metadata takes ~3 ms, and an experiment's
+    # worker resolves a law and a reference per run (a package installed meanwhile counts from the next process).
     eps = importlib.metadata.entry_points(group=group)
-    return {ep.name: ep for ep in sorted(eps, key=lambda e: e.name)}
+    return tuple((ep.name, ep) for ep in sorted(eps, key=lambda e: e.name))
 
 
 def _from_file(path: Path, attr: str, option: str, spec: str) -> Any:

@@ -5,6 +5,7 @@ the usage error, and signal handling. One definition each; both CLIs and the lab
 from __future__ import annotations
 
 import enum
+import functools
 import signal
 import threading
 from types import FrameType
@@ -78,6 +79,11 @@ class StopSignals:
 
 def software_versions() -> dict[str, str]:
     """The versions a recording's metadata names: this project, the wire protocol, Python and the libraries."""
+    return dict(_versions())
+
+
+@functools.lru_cache(maxsize=1)
+def _versions() -> tuple[tuple[str, str], ...]:  # once per process: ~3 ms of metadata reads, every run's metadata
     import importlib.metadata
     import platform
 
@@ -89,10 +95,10 @@ def software_versions() -> dict[str, str]:
         except importlib.metadata.PackageNotFoundError:
             return "not installed"
 
-    return {
-        "can-hil-rig": version("can-hil-rig"),
-        "protocol": str(firmware_proto.PROTOCOL_VERSION),
-        "python": platform.python_version(),
-        "python-can": version("python-can"),
-        "pyarrow": version("pyarrow"),
-    }
+    return (
+        ("can-hil-rig", version("can-hil-rig")),
+        ("protocol", str(firmware_proto.PROTOCOL_VERSION)),
+        ("python", platform.python_version()),
+        ("python-can", version("python-can")),
+        ("pyarrow", version("pyarrow")),
+    )

@@ -11,14 +11,18 @@ from contextlib import contextmanager
 
 @contextmanager
 def quiet_gc() -> Iterator[None]:
-    """Collect once, then move every object alive so far out of the collector's sight for the loop's duration.
+    """Collect the young generations, then move every object alive so far out of the collector's sight for the
+    loop's duration.
 
     Why: right after start-up (numpy, pyarrow, python-can, cantools imported) the heap holds several hundred
     thousand objects, and the first full collection inside the loop stops the process for 5-10 ms, more than the
     controller's 5-period staleness limit at 1 kHz. Frozen objects are never scanned, so the collections that
-    still run inside the loop only see the loop's own short-lived garbage and take microseconds.
+    still run inside the loop only see the loop's own short-lived garbage and take microseconds. Only the young
+    generations are collected first: a full collection of that heap took 48 ms per run in an experiment's worker
+    (18 of them in ``hil experiment paper``), and garbage already in the oldest generation is collected by the
+    collector as usual once :func:`gc.unfreeze` hands it back.
     """
-    gc.collect()
+    gc.collect(1)
     gc.freeze()
     try:
         yield
