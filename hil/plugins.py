@@ -37,7 +37,7 @@ def registered(group: str) -> dict[str, importlib.metadata.EntryPoint]:
     return dict(_scan(group))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _scan(group: str) -> tuple[tuple[str, importlib.metadata.EntryPoint], ...]:
     # Once per process and group: reading every installed distribution's metadata takes ~3 ms, and an experiment's
     # worker resolves a law and a reference per run (a package installed meanwhile counts from the next process).
