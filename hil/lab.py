@@ -195,8 +195,11 @@ class EmulatorSpec:
         return [*words, *self.extra]
 
 
-_PRELOAD = ("plant_emulator.cli", "can.interfaces.udp_multicast", "hil.rig.udpframing")
-"""What the fork server imports once, so that a preloaded child starts with it imported."""
+_PRELOAD = ("plant_emulator.cli", "can.interfaces.udp_multicast", "hil.rig.udpframing", "hil.lab", "hil.cli.main")
+"""What the fork server imports once, so that a preloaded child starts with it imported: the emulator, its bus,
+and what every child imports before it runs a line of it (this module, which holds its target, and the ``hil``
+script's module, which multiprocessing runs again as the child's ``__mp_main__``): ~60 ms a child otherwise,
+several times that where no bytecode is cached (``PYTHONDONTWRITEBYTECODE``)."""
 
 
 def _forkserver() -> multiprocessing.context.BaseContext:
