@@ -64,7 +64,7 @@ def _c(n: int) -> bytes:
 
 _STD = tuple(struct.Struct(f">{len(_A)}sd{len(_B)}sH{len(_c(n))}s{n}s{len(_TAIL_FALSE)}s") for n in range(9))
 _STD_C = tuple(_c(n) for n in range(9))
-_STD_BY_SIZE = {st.size: (n, st, _STD_C[n]) for n, st in enumerate(_STD)}
+_STD_BY_SIZE = {st.size: (st, _STD_C[n]) for n, st in enumerate(_STD)}
 
 
 def _id_bytes(arbitration_id: int) -> bytes:
@@ -186,6 +186,11 @@ def _fast_unpack(raw: bytes, timestamp: float) -> can.Message | None:
     # Message(check=True)'s rules for a classic data frame: dlc = len(data) <= 8, the id within 11 or 29 bits
     if dlc != size or size > 8 or can_id >= (0x20000000 if extended else 0x800) or not 0.0 <= timestamp < _INF:
         return None
+    return _data_frame(timestamp, can_id, extended, channel, raw[start:end])
+
+
+def _data_frame(timestamp: float, can_id: int, extended: bool, channel: str | None, data: bytes) -> can.Message:
+    """What ``Message(check=True, ...)`` makes of a received classic data frame, without its keyword handling."""
     m = _new(can.Message)
     m.timestamp = timestamp
     m.arbitration_id = can_id
@@ -193,8 +198,8 @@ def _fast_unpack(raw: bytes, timestamp: float) -> can.Message | None:
     m.is_remote_frame = False
     m.is_error_frame = False
     m.channel = channel
-    m.dlc = dlc
-    m.data = bytearray(raw[start:end])
+    m.dlc = len(data)
+    m.data = bytearray(data)
     m.is_fd = False
     m.is_rx = True
     m.bitrate_switch = False
@@ -206,23 +211,10 @@ def unpack(raw: bytes, timestamp: float) -> can.Message:
     """``unpack_message(raw, replace={"timestamp": timestamp}, check=True)``: the same message, the same errors."""
     std = _STD_BY_SIZE.get(len(raw))
     if std is not None and 0.0 <= timestamp < _INF:
-        n, layout, c = std
+        layout, c = std
         a, _, b, can_id, got_c, data, tail = layout.unpack(raw)
         if a == _A and b == _B and got_c == c and tail == _TAIL_FALSE and can_id < 0x800:
-            m = _new(can.Message)
-            m.timestamp = timestamp
-            m.arbitration_id = can_id
-            m.is_extended_id = False
-            m.is_remote_frame = False
-            m.is_error_frame = False
-            m.channel = None
-            m.dlc = n
-            m.data = bytearray(data)
-            m.is_fd = False
-            m.is_rx = True
-            m.bitrate_switch = False
-            m.error_state_indicator = False
-            return m
+            return _data_frame(timestamp, can_id, False, None, data)
     msg = _fast_unpack(raw, timestamp) if len(raw) > 40 else None
     if msg is None:
         return unpack_message(raw, replace={"timestamp": timestamp}, check=True)
