@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import socket
 
 import can
+import pytest
 from can.interfaces.udp_multicast import UdpMulticastBus
 from conftest import free_udp_port
 
-from hil.rig.buses import RCVBUF_BYTES, open_bus, receive_only
+from hil.rig.buses import RCVBUF_BYTES, open_bus, receive_only, tune_bus
 from hil.rig.udpframing import FastUdpMulticastBus
 
 
@@ -53,6 +55,22 @@ def test_pinned_buses_still_hear_each_other_without_loss_or_duplicates() -> None
         a.shutdown()
         b.shutdown()
 
+
+def test_tuning_a_bus_again_changes_nothing_and_warns_nothing(caplog: pytest.LogCaptureFixture) -> None:
+    port = free_udp_port()
+    a = open_bus(argparse.Namespace(bus_kwargs={"port": port}))  # tuned (this suite's conftest tunes it first too)
+    b = open_bus(argparse.Namespace(bus_kwargs={"port": port}))
+    try:
+        with caplog.at_level(logging.INFO, logger="hil.rig.buses"):
+            tune_bus(a)
+        assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
+        assert _multicast_if(a) == "127.0.0.1"
+        a.send(can.Message(arbitration_id=0x181, data=bytes(8), is_extended_id=False))
+        msg = b.recv(2.0)
+        assert msg is not None and msg.arbitration_id == 0x181
+    finally:
+        a.shutdown()
+        b.shutdown()
 
 
 def test_receive_only_delivers_just_the_named_ids() -> None:

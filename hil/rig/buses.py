@@ -85,6 +85,7 @@ def _pin_to_loopback(sock: socket.socket, group: str | None) -> None:
     ``sendto`` block for up to ~100 ms, which stalled both loops). The loopback copy is all that processes on one
     machine need. ``HIL_MULTICAST_LOOPBACK=0`` in the environment keeps python-can's behaviour (processes on
     several hosts of one LAN). Best effort: a kernel that refuses leaves the socket as python-can made it.
+    Idempotent: a socket already pinned stays as it is.
     """
     if group is None or os.environ.get("HIL_MULTICAST_LOOPBACK", "1") == "0":
         return
@@ -103,6 +104,8 @@ def _pin_to_loopback(sock: socket.socket, group: str | None) -> None:
             sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, grp + lo4)
             drop = (socket.IPPROTO_IP, socket.IP_DROP_MEMBERSHIP, grp + struct.pack("@I", socket.INADDR_ANY))
     except OSError as exc:
+        if exc.errno == errno.EADDRINUSE:  # a member on the loopback already: this socket was pinned before
+            return
         log.warning("udp_multicast: could not pin group %s to the loopback interface (%s); frames also leave "
                     "this host", group, exc)
         return
