@@ -14,7 +14,10 @@ The probe alternates blocks of samples between the two, paced at 1 kHz, so both 
 
 The controller runs in lockstep so that it waits for the probe's floor blocks (the per-sample path is the same code
 in both modes). Each side is on its own bus (a private udp_multicast port each; on SocketCAN the ids keep them
-apart). Result: the rig / floor ratio of the medians and of the p99s. Target (issue 14): median ratio <= 1.5.
+apart). Every udp_multicast bus here is opened as the rig opens its own (:func:`hil.rig.buses.tune_bus`: loopback,
+receive buffer, :mod:`hil.rig.udpframing`'s codec of python-can's framing), the floor's too, so the ratio compares
+the rig with the same transport. Result: the rig / floor ratio of the medians and of the p99s. Target (issue 14):
+median ratio <= 1.5.
 """
 
 from __future__ import annotations
