@@ -21,7 +21,7 @@ from conftest import SOCKETCAN_SKIP_REASON, vcan0_present
 from rig_helpers import builtin_law
 
 from firmware_proto.calibration import load_calibration
-from firmware_proto.frames import Fault, encode_command, frame_ids
+from firmware_proto.frames import DriveState, Fault, encode_command, frame_ids
 from hil.loop import ControlLoop, LoopConfig
 from hil.references import StepReference
 from hil.rig.buses import receive_only
@@ -187,10 +187,17 @@ def test_interface_down_and_up_mid_run_stops_the_controller_and_no_torque_follow
                                            plant=PlantConfig(friction=NO_FRICTION)), recorder=truth)  # fmt: skip
     loop = ControlLoop(ctl_bus, LoopConfig(cal, StepReference(), mode=Mode.FREE_RUN, duration_s=60.0,
                                            stale_periods=100.0, settle_s=0.2), builtin_law("isdob", cal))
+    pulled_enabled: list[bool] = []
     try:
         with NodeThread(node, "drive-on-vcan0", finish_timeout_s=0.0):
             def cable() -> None:
-                time.sleep(2.0)
+                # Pulled once the controller has enabled the drive, not after a fixed delay: under CPU emulation the
+                # settling took longer than the 2 s this waited once, and a drive never enabled trips no watchdog.
+                deadline = time.monotonic() + 120.0
+                while node.drive.state is not DriveState.ENABLED and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                time.sleep(0.5)
+                pulled_enabled.append(node.drive.state is DriveState.ENABLED)
                 subprocess.run(["ip", "link", "set", "vcan0", "down"], check=True)
                 time.sleep(3.0)
                 subprocess.run(["ip", "link", "set", "vcan0", "up"], check=True)
@@ -203,20 +210,22 @@ def test_interface_down_and_up_mid_run_stops_the_controller_and_no_torque_follow
             unplug.join()
             sent_before = node.drive.rejected
             # The interface is back: nothing of the stopped controller may arrive. Wait for the drive to serve past
-            # its watchdog time and a second more (the emulated CPU serves fewer samples than real time).
-            deadline = time.monotonic() + 60.0
+            # its watchdog time and a second more (the emulated CPU serves far fewer samples than real time).
+            deadline = time.monotonic() + 150.0
             while len(truth.rows) < zero_from + round(cal.sample_rate_hz) and time.monotonic() < deadline:
                 time.sleep(0.1)
     finally:
         for b in (drive_bus, ctl_bus):
             b.shutdown()
         subprocess.run(["ip", "link", "set", "vcan0", "up"], check=False)
+    served = f"the drive served {len(truth.rows)} samples, {rows_at_end} of them before the stop"
+    assert pulled_enabled == [True], f"the drive was not ENABLED when the interface went down ({served})"
     assert result.exit_code == ExitCode.STOPPED and result.reason.value in ("bus error", "stale feedback")
-    assert node.drive.faults & (Fault.WATCHDOG | Fault.STALE), node.drive.faults
-    assert node.drive.rejected == sent_before
     assert any((r[5], r[6]) != (0.0, 0.0) for r in truth.rows[:rows_at_end]), "the drive was enabled before"
     after = truth.rows[zero_from:]
-    assert after, f"the drive served only {len(truth.rows)} samples, {rows_at_end} of them before the stop"
+    assert after, served
+    assert node.drive.faults & (Fault.WATCHDOG | Fault.STALE), f"{node.drive.state.name}, {node.drive.faults!r}; {served}"
+    assert node.drive.rejected == sent_before
     assert all((r[5], r[6]) == (0.0, 0.0) for r in after)
 
 
