@@ -17,7 +17,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 from conftest import bus_kwargs
-from rig_helpers import builtin_law
+from rig_helpers import builtin_law, run_pair
 
 from firmware_proto.calibration import load_calibration
 from firmware_proto.cia402 import state_machine as sm
@@ -78,24 +78,14 @@ def test_a_refusal_through_the_cli_is_a_message_and_exit_1(capsys: pytest.Captur
 
 def test_lockstep_closed_loop_as_two_processes_over_udp_multicast(tmp_path: Path) -> None:
     _, bus = udp_bus()
-    emulator = subprocess.Popen(
-        [sys.executable, "-m", "plant_emulator", *bus, "--protocol", "cia402", "--mode", "lockstep", "--duration", "2",
-         "--payload", "0.2", "--friction", "none", "--record", str(tmp_path / "truth.parquet")],
-        cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    pair = run_pair(
+        [*bus, "--protocol", "cia402", "--mode", "lockstep", "--duration", "2", "--payload", "0.2", "--friction", "none",
+         "--record", str(tmp_path / "truth.parquet")],
+        [*bus, "--drive", "cia402", "--mode", "lockstep", "--duration", "2", "--record", str(tmp_path / "run.parquet")],
+        cwd=ROOT, env=ENV,
     )  # fmt: skip
-    try:
-        ctl = subprocess.run(
-            [sys.executable, "-m", "hil", "run", *bus, "--drive", "cia402", "--mode", "lockstep", "--duration", "2",
-             "--record", str(tmp_path / "run.parquet")],
-            cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=120,
-        )  # fmt: skip
-        emu_out, _ = emulator.communicate(timeout=60)
-    finally:
-        if emulator.poll() is None:
-            emulator.kill()
-            emulator.wait()
-    assert ctl.returncode == 0, ctl.stdout + ctl.stderr
-    assert emulator.returncode == 0, emu_out
+    pair.assert_ok()
+    ctl = pair.controller
     assert "CiA 402 nodes 1,2 (RPDO sync)" in ctl.stdout
     assert "complete: answered 2000 of 2000 samples reached (skipped 0, missed 0)" in ctl.stdout
     assert "drive: ENABLED" in ctl.stdout

@@ -18,7 +18,7 @@ import can
 import pyarrow.parquet as pq
 import pytest
 from conftest import SOCKETCAN_SKIP_REASON, vcan0_present
-from rig_helpers import builtin_law
+from rig_helpers import builtin_law, run_pair
 
 from firmware_proto.calibration import load_calibration
 from firmware_proto.frames import DriveState, Fault, encode_command, frame_ids
@@ -44,29 +44,17 @@ def test_lockstep_closed_loop_as_two_processes_on_vcan0(tmp_path: Path, drive_co
     """plant-emulator and hil run as separate processes on vcan0: step (24), I-SDOB, 0.3 kg vs the 0.2 kg model."""
     node = "41"  # a node id no other test uses, so a leftover process cannot answer for this one
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    emulator = subprocess.Popen(
-        [sys.executable, "-m", "plant_emulator", *BUS, "--node-id", node, "--mode", "lockstep", "--duration", "2",
-         "--payload", "0.3", "--friction", "none", "--record", str(tmp_path / "truth.parquet"),
-         "--drive-core", drive_core,
+    run_pair(
+        [*BUS, "--node-id", node, "--mode", "lockstep", "--duration", "2", "--payload", "0.3", "--friction", "none",
+         "--record", str(tmp_path / "truth.parquet"), "--drive-core", drive_core,
          # the controller may still be importing when the drive's sample 0 goes out (over 10 s seen in CI)
          "--lockstep-timeout", "120"],
-        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )
-    try:
-        controller = subprocess.run(
-            [sys.executable, "-m", "hil", "run", *BUS, "--node-id", node, "--mode", "lockstep", "--duration", "2",
-             "--reference", "step", "--controller", "isdob", "--record", str(tmp_path / "run.parquet"),
-             # both processes import for seconds under the VM's software emulation; this test is not about start-up
-             "--start-timeout", "60"],
-            cwd=ROOT, env=env, capture_output=True, text=True, timeout=300,
-        )
-        emulator_out, _ = emulator.communicate(timeout=60)
-    finally:
-        if emulator.poll() is None:
-            emulator.kill()
-            emulator.wait()
-    assert controller.returncode == 0, controller.stdout + controller.stderr + "\nemulator:\n" + emulator_out
-    assert emulator.returncode == 0, emulator_out
+        [*BUS, "--node-id", node, "--mode", "lockstep", "--duration", "2", "--reference", "step", "--controller",
+         "isdob", "--record", str(tmp_path / "run.parquet"),
+         # both processes import for seconds under the VM's software emulation; this test is not about start-up
+         "--start-timeout", "60"],
+        cwd=ROOT, env=env, timeout_s=300,
+    ).assert_ok()
     run = pq.read_table(tmp_path / "run.parquet").to_pydict()
     assert len(run["t"]) == 2000
     for j in (1, 2):

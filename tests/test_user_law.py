@@ -8,14 +8,13 @@ from __future__ import annotations
 import importlib.util
 import math
 import os
-import subprocess
-import sys
 import textwrap
 from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+import rig_helpers
 from conftest import free_udp_port
 
 from firmware_proto.calibration import load_calibration
@@ -74,26 +73,14 @@ def run_pair(tmp: Path, emulator: list[str], controller: list[str], duration: st
     bus = ["-i", "udp_multicast", "-c", "239.74.163.2", "--bus-kwargs", f"port={free_udp_port()}"]
     truth, record = tmp / "truth.parquet", tmp / "run.parquet"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    emu = subprocess.Popen(
-        [sys.executable, "-m", "plant_emulator", *bus, "--mode", "lockstep", "--duration", duration,
-         "--record", str(truth), *emulator],
-        cwd=tmp, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    pair = rig_helpers.run_pair(
+        [*bus, "--mode", "lockstep", "--duration", duration, "--record", str(truth), *emulator],
+        [*bus, "--mode", "lockstep", "--duration", duration, "--record", str(record), *controller],
+        cwd=tmp, env=env, timeout_s=180,
     )  # fmt: skip
-    try:
-        ctl = subprocess.run(
-            [sys.executable, "-m", "hil", "run", *bus, "--mode", "lockstep", "--duration", duration,
-             "--record", str(record), *controller],
-            cwd=tmp, env=env, capture_output=True, text=True, timeout=180,
-        )  # fmt: skip
-        emu_out, emu_err = emu.communicate(timeout=60)
-    finally:
-        if emu.poll() is None:
-            emu.kill()
-            emu.wait()
-    assert ctl.returncode == 0, ctl.stdout + ctl.stderr
-    assert emu.returncode == 0, emu_out + emu_err
-    assert "Traceback" not in ctl.stderr + emu_err
-    return record, truth, ctl.stdout
+    pair.assert_ok()
+    assert "Traceback" not in pair.controller.stderr + pair.emulator_out
+    return record, truth, pair.controller.stdout
 
 
 def _import(path: Path):  # type: ignore[no-untyped-def]

@@ -13,6 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 from conftest import free_udp_port
 from rerun.chunk import RrdReader
+from rig_helpers import run_pair
 
 from hil.viz import APP_ID, RECORDING_ID_ENV, merge_rrd, new_recording_id
 
@@ -40,26 +41,15 @@ def test_hil_run_and_plant_emulator_write_one_recording_with_one_row_per_sample(
     for the emulator and --recording-id for the controller: the merge is one recording holding both."""
     port, rid, duration_s = free_udp_port(), new_recording_id(), 1.0
     ctl_rrd, emu_rrd = tmp_path / "controller.rrd", tmp_path / "emulator.rrd"
-    emulator = subprocess.Popen(
-        [sys.executable, "-m", "plant_emulator", *_bus(port), "--mode", "lockstep", "--duration", f"{duration_s:g}",
-         "--record", str(tmp_path / "truth.parquet"), "--save", str(emu_rrd)],
-        cwd=ROOT, env=_headless_env(**{RECORDING_ID_ENV: rid}), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-        text=True,
+    pair = run_pair(
+        [*_bus(port), "--mode", "lockstep", "--duration", f"{duration_s:g}", "--record", str(tmp_path / "truth.parquet"),
+         "--save", str(emu_rrd)],
+        [*_bus(port), "--mode", "lockstep", "--duration", f"{duration_s:g}", "--reference", "cardioid",
+         "--record", str(tmp_path / "ctl.parquet"), "--save", str(ctl_rrd), "--recording-id", rid],
+        cwd=ROOT, env=_headless_env(), emulator_env=_headless_env(**{RECORDING_ID_ENV: rid}), timeout_s=60,
     )  # fmt: skip
-    try:
-        run = subprocess.run(
-            [sys.executable, "-m", "hil", "run", *_bus(port), "--mode", "lockstep", "--duration", f"{duration_s:g}",
-             "--reference", "cardioid", "--record", str(tmp_path / "ctl.parquet"), "--save", str(ctl_rrd),
-             "--recording-id", rid],
-            cwd=ROOT, env=_headless_env(), capture_output=True, text=True, timeout=60,
-        )  # fmt: skip
-        emu_out, _ = emulator.communicate(timeout=60)
-    finally:
-        if emulator.poll() is None:
-            emulator.kill()
-            emulator.wait()
-    assert run.returncode == 0, run.stdout + run.stderr
-    assert emulator.returncode == 0, emu_out
+    pair.assert_ok()
+    run = pair.controller
     assert f"recording id {rid}" in run.stdout
     merged = tmp_path / "run.rrd"
     merge_rrd([ctl_rrd, emu_rrd], merged)

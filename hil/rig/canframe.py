@@ -46,16 +46,19 @@ class Frame(can.Message):
         return self.__deepcopy__(None)
 
 
-def data_frame(arbitration_id: int, data: bytes | bytearray) -> Frame:
-    """The frame ``can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)`` makes: a classic
-    data frame with an 11-bit id, dlc = len(data), not yet sent (timestamp 0, no channel)."""
+def data_frame(arbitration_id: int, data: bytes | bytearray, timestamp: float = 0.0, is_extended_id: bool = False,
+               channel: str | None = None) -> Frame:
+    """The frame ``can.Message(arbitration_id=..., data=..., is_extended_id=..., timestamp=..., channel=...)``
+    makes: a classic data frame, dlc = len(data); by default 11-bit and not yet sent (timestamp 0, no channel).
+    Arguments are not checked: callers build frames they know to be valid (the wire codecs, a receive path that
+    has checked them as ``Message(check=True)`` would)."""
     m = _new(Frame)
-    m.timestamp = 0.0
+    m.timestamp = timestamp
     m.arbitration_id = arbitration_id
-    m.is_extended_id = False
+    m.is_extended_id = is_extended_id
     m.is_remote_frame = False
     m.is_error_frame = False
-    m.channel = None
+    m.channel = channel
     m.dlc = len(data)
     m.data = bytearray(data)
     m.is_fd = False

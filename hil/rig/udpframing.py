@@ -29,7 +29,7 @@ from can.interfaces.udp_multicast import UdpMulticastBus
 from can.interfaces.udp_multicast.bus import SO_TIMESTAMPNS
 from can.interfaces.udp_multicast.utils import pack_message, unpack_message
 
-_new = can.Message.__new__
+from hil.rig.canframe import data_frame
 
 # The map's fixed text: fixmap(11), then each key as a fixstr. Values: float64 timestamp, the id as uint32
 # (0xCE) or as msgpack's shortest form, bools as 0xC2/0xC3, channel nil (0xC0) or a fixstr, dlc as a positive
@@ -186,25 +186,7 @@ def _fast_unpack(raw: bytes, timestamp: float) -> can.Message | None:
     # Message(check=True)'s rules for a classic data frame: dlc = len(data) <= 8, the id within 11 or 29 bits
     if dlc != size or size > 8 or can_id >= (0x20000000 if extended else 0x800) or not 0.0 <= timestamp < _INF:
         return None
-    return _data_frame(timestamp, can_id, extended, channel, raw[start:end])
-
-
-def _data_frame(timestamp: float, can_id: int, extended: bool, channel: str | None, data: bytes) -> can.Message:
-    """What ``Message(check=True, ...)`` makes of a received classic data frame, without its keyword handling."""
-    m = _new(can.Message)
-    m.timestamp = timestamp
-    m.arbitration_id = can_id
-    m.is_extended_id = extended
-    m.is_remote_frame = False
-    m.is_error_frame = False
-    m.channel = channel
-    m.dlc = len(data)
-    m.data = bytearray(data)
-    m.is_fd = False
-    m.is_rx = True
-    m.bitrate_switch = False
-    m.error_state_indicator = False
-    return m
+    return data_frame(can_id, raw[start:end], timestamp, extended, channel)
 
 
 def unpack(raw: bytes, timestamp: float) -> can.Message:
@@ -214,7 +196,7 @@ def unpack(raw: bytes, timestamp: float) -> can.Message:
         layout, c = std
         a, _, b, can_id, got_c, data, tail = layout.unpack(raw)
         if a == _A and b == _B and got_c == c and tail == _TAIL_FALSE and can_id < 0x800:
-            return _data_frame(timestamp, can_id, False, None, data)
+            return data_frame(can_id, data, timestamp)
     msg = _fast_unpack(raw, timestamp) if len(raw) > 40 else None
     if msg is None:
         return unpack_message(raw, replace={"timestamp": timestamp}, check=True)
