@@ -101,11 +101,11 @@ def cache_dir() -> Path:
     return Path(base) / "can-hil-rig" / "ccore"
 
 
-def _digest(compiler: str) -> str:
+def _digest(compiler: str, flags: tuple[str, ...], sources: tuple[Path, ...]) -> str:
     h = hashlib.sha256()
-    for part in (compiler, " ".join(CFLAGS)):
+    for part in (compiler, " ".join(flags)):
         h.update(part.encode() + b"\0")
-    for path in (*(C_DIR / s for s in SOURCES + HEADERS), GENERATOR, DBC, _cantools_generator()):
+    for path in (*sources, *(C_DIR / s for s in HEADERS), GENERATOR, DBC, _cantools_generator()):
         h.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
     return h.hexdigest()[:16]
 
@@ -120,36 +120,45 @@ def _cantools_generator() -> Path:
 
 def build_library(directory: Path | None = None) -> Path:
     """The path of the built shared library, compiling it first if this exact build is not cached yet."""
+    return build("drive_core", tuple(C_DIR / s for s in SOURCES), CFLAGS, ".so", "--drive-core c", directory)
+
+
+def build(name: str, sources: tuple[Path, ...], flags: tuple[str, ...], suffix: str, option: str,
+          directory: Path | None = None) -> Path:  # fmt: skip
+    """``name-<digest><suffix>`` built from ``sources``, the drive core's headers and the generated frame codec.
+
+    ``option`` is what the user asked for (it names the error). The digest covers the compiler, the flags, every
+    source and header, the DBC and cantools' generator: a changed input builds a new file, an unchanged one is
+    reused."""
     compiler = find_compiler()
     if compiler is None:
         raise CCoreUnavailable(
-            "--drive-core c: no C compiler found (looked for $CC, cc, gcc and clang on PATH); install one "
+            f"{option}: no C compiler found (looked for $CC, cc, gcc and clang on PATH); install one "
             "(e.g. `apt-get install gcc`) or run the default --drive-core python"
         )
     out_dir = directory or cache_dir()
-    target = out_dir / f"drive_core-{_digest(compiler)}.so"
+    target = out_dir / f"{name}-{_digest(compiler, flags, sources)}{suffix}"
     if target.exists():
         return target
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise CCoreUnavailable(f"--drive-core c: cannot create the build cache {out_dir}: {exc}") from exc
+        raise CCoreUnavailable(f"{option}: cannot create the build cache {out_dir}: {exc}") from exc
     from firmware_proto.c.generate import generate  # cantools: only to build
 
-    with tempfile.TemporaryDirectory(prefix="drive-core-") as tmp:
+    with tempfile.TemporaryDirectory(prefix=f"{name}-") as tmp:
         codec = generate(tmp)
         partial = out_dir / f".{target.name}.{os.getpid()}.tmp"
-        cmd = [compiler, *CFLAGS, *(f"-I{d}" for d in codec.include_dirs),
-               *(str(C_DIR / s) for s in SOURCES), str(codec.source), "-o", str(partial)]
-        log.info("building the C drive core: %s", " ".join(cmd))
+        cmd = [compiler, *flags, f"-I{C_DIR}", *(f"-I{d}" for d in codec.include_dirs),
+               *(str(s) for s in sources), str(codec.source), "-o", str(partial)]
+        log.info("building %s: %s", name, " ".join(cmd))
         try:
             result = subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=False)
         except OSError as exc:
-            raise CCoreUnavailable(f"--drive-core c: cannot run the C compiler {compiler}: {exc}") from exc
+            raise CCoreUnavailable(f"{option}: cannot run the C compiler {compiler}: {exc}") from exc
         if result.returncode != 0:
             partial.unlink(missing_ok=True)
-            raise CCoreUnavailable(
-                f"--drive-core c: building the C core failed ({' '.join(cmd)}):\n{result.stderr.strip()}")
+            raise CCoreUnavailable(f"{option}: building {name} failed ({' '.join(cmd)}):\n{result.stderr.strip()}")
         os.replace(partial, target)  # atomic: a concurrent build of the same sources writes the same file
     return target
 
@@ -189,7 +198,85 @@ _INIT_ERRORS = {-1: "node_id", -2: "mode", -3: "period_ticks", -4: "watchdog_tic
                 -6: "slip_periods", -7: "delay_ticks", -8: "repeat_ticks", -9: "timeout_ticks", -10: "hal"}
 
 
-class CDriveCore:
+class SnapshotViews:
+    """The :class:`plant_emulator.node.NodeCore` properties of a C core, read from its ``dn_snapshot`` words."""
+
+    def snapshot(self) -> tuple[int, ...]:
+        raise NotImplementedError
+
+    def _word(self, index: int) -> int:
+        return self.snapshot()[index]
+
+    @staticmethod
+    def _signed(word: int) -> int:
+        return word - (1 << 32) if word & 0x80000000 else word
+
+    @property
+    def state(self) -> DriveState:
+        return DriveState(self._word(0))
+
+    @property
+    def faults(self) -> Fault:
+        return Fault(self._word(1))
+
+    @property
+    def last_reason(self) -> Fault:
+        return Fault(self._word(2))
+
+    @property
+    def session(self) -> int:
+        return self._word(3)
+
+    @property
+    def dac1(self) -> int:
+        return self._signed(self._word(4))
+
+    @property
+    def dac2(self) -> int:
+        return self._signed(self._word(5))
+
+    @property
+    def last_valid(self) -> int:
+        return self._word(6)
+
+    @property
+    def rejected(self) -> int:
+        return self._word(7)
+
+    @property
+    def rejected_by(self) -> list[int]:
+        return list(self.snapshot()[8:8 + FAULT_CAUSES])
+
+    @property
+    def rejected_by_cause(self) -> dict[Fault, int]:
+        return {Fault(1 << bit): n for bit, n in enumerate(self.rejected_by) if n}
+
+    @property
+    def ignored(self) -> int:
+        return self._word(14)
+
+    @property
+    def overruns(self) -> int:
+        return self._word(15)
+
+    @property
+    def slips(self) -> int:
+        return self._word(16)
+
+    @property
+    def served(self) -> int:
+        return self._word(17)
+
+    @property
+    def finished(self) -> bool:
+        return bool(self._word(19))
+
+    @property
+    def sample(self) -> int:
+        return self._word(20)
+
+
+class CDriveCore(SnapshotViews):
     """:class:`plant_emulator.drive.DriveCore`'s interface on the C core."""
 
     def __init__(self, config: CoreConfig, hal: Hal) -> None:
@@ -285,74 +372,3 @@ class CDriveCore:
             self._fresh = True
         return tuple(self._snap)
 
-    # --- views (dn_snapshot order) ------------------------------------------------------------------------------
-    def _word(self, index: int) -> int:
-        return self.snapshot()[index]
-
-    @staticmethod
-    def _signed(word: int) -> int:
-        return word - (1 << 32) if word & 0x80000000 else word
-
-    @property
-    def state(self) -> DriveState:
-        return DriveState(self._word(0))
-
-    @property
-    def faults(self) -> Fault:
-        return Fault(self._word(1))
-
-    @property
-    def last_reason(self) -> Fault:
-        return Fault(self._word(2))
-
-    @property
-    def session(self) -> int:
-        return self._word(3)
-
-    @property
-    def dac1(self) -> int:
-        return self._signed(self._word(4))
-
-    @property
-    def dac2(self) -> int:
-        return self._signed(self._word(5))
-
-    @property
-    def last_valid(self) -> int:
-        return self._word(6)
-
-    @property
-    def rejected(self) -> int:
-        return self._word(7)
-
-    @property
-    def rejected_by(self) -> list[int]:
-        return list(self.snapshot()[8:8 + FAULT_CAUSES])
-
-    @property
-    def rejected_by_cause(self) -> dict[Fault, int]:
-        return {Fault(1 << bit): n for bit, n in enumerate(self.rejected_by) if n}
-
-    @property
-    def ignored(self) -> int:
-        return self._word(14)
-
-    @property
-    def overruns(self) -> int:
-        return self._word(15)
-
-    @property
-    def slips(self) -> int:
-        return self._word(16)
-
-    @property
-    def served(self) -> int:
-        return self._word(17)
-
-    @property
-    def finished(self) -> bool:
-        return bool(self._word(19))
-
-    @property
-    def sample(self) -> int:
-        return self._word(20)
