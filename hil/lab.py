@@ -148,7 +148,7 @@ class EmulatorSpec:
     record: Path | None = None
     inject: tuple[str, ...] = ()  # --inject specs for the emulator's bus (hil.rig.faultbus)
     inject_seed: int = 0
-    drive_core: str = "python"  # plant-emulator --drive-core: python, or c (firmware_proto/c/drive_core.c)
+    drive_core: str = "auto"  # plant-emulator --drive-core: auto, python, c or native (plant_emulator.node.CoreKind)
     extra: tuple[str, ...] = ()  # further options, already spelled (Rerun's, a protocol's)
     protocol: str = "v1"
     node_ids: tuple[int, int] | None = None
@@ -160,7 +160,7 @@ class EmulatorSpec:
                 if value is not None:
                     raise LabError(f"{name}: only for protocol v1 (a CiA 402 drive's watchdog is the RPDO event "
                                    "timer the controller writes; its delay is the synchronous RPDO's period)")
-            if self.drive_core != "python":
+            if self.drive_core not in ("auto", "python"):
                 raise LabError(f"drive_core: {self.drive_core!r} only for protocol v1 (the C core is the v1 drive "
                                "node's)")
             words += ["--protocol", "cia402"]

@@ -18,6 +18,7 @@ In-process (tests, tools)::
     print(result.summary(), result.exit_code)
 
 Modules: :mod:`.physics` (true arm, friction, disturbances, actuator, RK4), :mod:`.sensors` (encoder, tach),
-:mod:`.drive` (state machine, pure), :mod:`.node` (bus loop, free-run / lockstep), :mod:`.truth` (Parquet),
-:mod:`.cli` (``plant-emulator``). Imports ``hil.rig.arm`` and ``hil.rig.buses``; nothing in ``hil``'s core imports this.
+:mod:`.drive` (state machine, pure), :mod:`.ccore` (the board's C core, ``--drive-core c``), :mod:`.engine` (that
+core with the plant and the sensors in C, ``--drive-core native``, the default where it builds), :mod:`.node` (bus
+loop, free-run / lockstep), :mod:`.truth` (Parquet), :mod:`.cli` (``plant-emulator``). Imports ``hil.rig.arm`` and ``hil.rig.buses``; nothing in ``hil``'s core imports this.
 """

@@ -41,7 +41,7 @@ from hil.viz import (
 
 from .ccore import CCoreUnavailable
 from .cia402 import cli as cia402_cli
-from .node import CoreKind, DriveNode, EndReason, NodeConfig, NodeConfigError
+from .node import DRIVE_CORE_HELP, CoreKind, DriveNode, EndReason, NodeConfig, NodeConfigError, resolve_core
 from .physics import (
     DEFAULT_FRICTION,
     DISTURBANCE_FORMS,
@@ -87,10 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--session-seed", type=int, metavar="N",
                    help="draw the drive's session tokens from a PRNG seeded with N, for reproducible captures "
                         "(default: os.urandom, a fresh token each power-up and each time the drive leaves ENABLED)")
-    g.add_argument("--drive-core", choices=[k.value for k in CoreKind], default=CoreKind.PYTHON.value,
-                   help="the drive-node logic: the Python core, or the portable C core a board runs "
-                        "(firmware_proto/c/drive_core.c, built with the system C compiler at first use) "
-                        "(default: python)")
+    g.add_argument("--drive-core", choices=[k.value for k in CoreKind], default=CoreKind.AUTO.value,
+                   help=DRIVE_CORE_HELP)
     g.add_argument("--record", type=Path, metavar="PATH", help="write the ground truth to this Parquet file")
     a = p.add_argument_group("the true arm")
     a.add_argument("--payload", type=float, default=0.2, metavar="KG", help="true payload mass (default 0.2 kg)")
@@ -159,7 +157,7 @@ def config_from_args(args: argparse.Namespace) -> NodeConfig:
             lockstep_timeout_s=args.lockstep_timeout,
             duration_s=args.duration,
             session_seed=args.session_seed,
-            drive_core=CoreKind(args.drive_core),
+            drive_core=resolve_core(CoreKind(args.drive_core)),  # the metadata says which one ran
         )
     except NodeConfigError as exc:
         raise UsageError(str(exc)) from exc

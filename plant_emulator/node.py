@@ -25,13 +25,14 @@ same frames and the same truth file, byte for byte.
 from __future__ import annotations
 
 import enum
+import functools
 import logging
 import math
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import NamedTuple, Protocol
+from typing import TYPE_CHECKING, NamedTuple, Protocol
 
 import can
 
@@ -58,6 +59,9 @@ from .drive import (
 from .physics import Plant, PlantConfig, lumped_disturbance
 from .sensors import JointSensor, Sensors, wrap_int32
 
+if TYPE_CHECKING:
+    from .engine import EngineCore
+
 log = logging.getLogger(__name__)
 _new_tuple = tuple.__new__  # a named tuple without its keyword-handling __new__ (three per served sample)
 _NOTED = int(Event.REJECTED | Event.WATCHDOG | Event.SLIP | Event.TIMEOUT | Event.DONE)
@@ -69,10 +73,47 @@ enough for a controller's backlog, bounded so that a flood of frames cannot keep
 
 
 class CoreKind(enum.StrEnum):
-    """Which implementation of the drive-node core runs (``plant-emulator --drive-core``)."""
+    """Which implementation of the drive-node core runs (``plant-emulator --drive-core``).
 
+    All give the same frames and truth, byte for byte (the differential tests); they differ in speed and in what
+    they need. ``native`` (:mod:`plant_emulator.engine`) compiles the plant and the sensors beside the C core and
+    is ~2.5x faster per lockstep sample than ``python``; ``auto``, the default, is ``native`` where it can be built
+    (a C compiler and this Python's headers) and ``python`` elsewhere. ``c`` is the board's core alone, its HAL in
+    Python (the firmware's own code in the emulator; about as fast as ``python``: ctypes calls back for the physics).
+    """
+
+    AUTO = "auto"
     PYTHON = "python"
     C = "c"
+    NATIVE = "native"
+
+
+DRIVE_CORE_HELP = (
+    "the drive-node implementation, all with the same frames and truth byte for byte: python; c, the portable C core "
+    "a board runs (firmware_proto/c/drive_core.c) with the physics in Python; native, that core with the plant and "
+    "sensors compiled beside it (~2.5x faster lockstep); c and native are built with the system C compiler at "
+    "first use; auto: native where it can be built, else python (default: auto)"
+)
+
+
+def resolve_core(kind: CoreKind) -> CoreKind:
+    """``auto`` -> ``native`` if the native node can be built and loaded here, else ``python``; others as given."""
+    if kind is not CoreKind.AUTO:
+        return kind
+    from .ccore import CCoreUnavailable
+    from .engine import load_engine
+
+    try:
+        load_engine()
+    except CCoreUnavailable as exc:
+        _log_fallback(str(exc))
+        return CoreKind.PYTHON
+    return CoreKind.NATIVE
+
+
+@functools.cache
+def _log_fallback(why: str) -> None:
+    log.info("--drive-core auto: the Python core runs (the native node is not available here: %s)", why)
 
 
 class NodeConfigError(ValueError):
@@ -94,7 +135,7 @@ class NodeConfig:
     slip_after_periods: int = 3
     status_period_s: float = 0.010
     session_seed: int | None = None  # None: session tokens from os.urandom; else a seeded PRNG (reproducible)
-    drive_core: CoreKind = CoreKind.PYTHON
+    drive_core: CoreKind = CoreKind.AUTO
 
     def __post_init__(self) -> None:
         period = self.calibration.period_s
@@ -266,11 +307,19 @@ class NodeCore(Protocol):
 
 
 def make_core(kind: CoreKind, config: CoreConfig, hal: DriveNode) -> NodeCore:
-    """The drive-node core of ``kind`` on ``hal``; the C one is built at first use (:mod:`plant_emulator.ccore`)."""
+    """The drive-node core of ``kind`` (not ``auto``: :func:`resolve_core`) on ``hal``; the compiled ones are built
+    at first use (:mod:`plant_emulator.ccore`)."""
     if kind is CoreKind.C:
         from .ccore import CDriveCore  # ctypes and the build only when asked for
 
         return CDriveCore(config, hal)
+    if kind is CoreKind.NATIVE:
+        from .engine import EngineCore
+
+        try:
+            return EngineCore(config, hal)
+        except ValueError as exc:  # a plant the engine cannot hold (e.g. more disturbances than it has room for)
+            raise NodeConfigError(f"--drive-core native: {exc}") from exc
     return DriveCore(config, hal)
 
 
@@ -316,7 +365,10 @@ class DriveNode:
         self._joints = cal.joints
         self._sessions = session_source(cfg.session_seed)
         self._pending: tuple[int, int, int] | None = None  # (sample, state, rejected) of the row not written yet
-        self.drive: NodeCore = make_core(cfg.drive_core, cfg.core_config(), self)
+        self.core_kind = resolve_core(cfg.drive_core)
+        self.drive: NodeCore = make_core(self.core_kind, cfg.core_config(), self)
+        # The native node integrates the plant and keeps the pending row itself (plant_emulator.engine).
+        self._engine: EngineCore | None = self.drive if self.core_kind is CoreKind.NATIVE else None  # type: ignore[assignment]
 
     # --- the core's HAL ----------------------------------------------------------------------------------------
     def now(self) -> int:
@@ -398,10 +450,19 @@ class DriveNode:
             self._once("recv", logging.WARNING, "bus receive error: %s", exc)
             return None
 
+    def _take_pending(self) -> tuple[int, int, int] | None:
+        """The (sample, state, rejected) of the truth row not written yet, or None; it is no longer pending."""
+        if self._engine is not None:
+            return self._engine.take_pending()  # type: ignore[no-any-return]
+        pending, self._pending = self._pending, None
+        return pending
+
     def _record(self, k: int, state: int, rejected: int) -> None:
         if self.recorder is None and self.on_sample is None:
             return
         p = self.plant
+        if self._engine is not None:
+            self._engine.sync_plant(p)
         t = k * self.period_s
         q1, q2, w1, w2 = p.q1, p.q2, p.qd1, p.qd2
         a1, a2 = p.acceleration()
@@ -442,19 +503,21 @@ class DriveNode:
         log.info(
             "drive node %d (%s, %g Hz, payload %g kg, %s core) on %s",
             self.ids.node_id, self.config.mode, self.cal.sample_rate_hz, self.config.plant.payload_kg,
-            self.config.drive_core, self.bus.channel_info,
+            self.core_kind, self.bus.channel_info,
         )
         ignore_looped_back(self.bus, tuple(sorted(self._own_ids)))  # udp_multicast: our own frames, in the kernel
         with quiet_gc():
             reason = self._serve_until(stop)
         # The last served sample's row; in lockstep only if it was answered (else its torque was never decided).
-        if self._pending is not None and (self.config.mode is Mode.FREE_RUN or reason is EndReason.DONE):
-            self._record(*self._pending)
-        self._pending = None
+        pending = self._take_pending()
+        if pending is not None and (self.config.mode is Mode.FREE_RUN or reason is EndReason.DONE):
+            self._record(*pending)
         return self.result(reason)
 
     def result(self, reason: EndReason) -> RunResult:
         d = self.drive
+        if self._engine is not None:
+            self._engine.sync_plant(self.plant)
         return RunResult(
             reason, d.served, d.overruns, d.slips, d.rejected, d.rejected_by_cause, d.ignored,
             dict(self.ignored_frames), d.state, d.faults, self.plant.t_s,

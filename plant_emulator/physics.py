@@ -16,6 +16,9 @@ down to the fixed split. A segment at the fixed split performs exactly the float
 fixed-step integrator that came before issue 14 (``adaptive_tol_rad = 0``: that integrator everywhere, bit for
 bit). With a current-loop lag the torque is part of the state and the fixed split is always used.
 
+``plant_emulator/c/engine.c`` is this integrator in C for the native drive node (:mod:`plant_emulator.engine`),
+operation for operation: keep the two in step (tests/test_native_engine.py holds them equal to the bit).
+
 ``tests/test_physics.py`` shows fourth-order convergence (halving the step divides the error by ~16: the tolerance
 scales with ``max_step_s ** 4``, so ``max_step_s`` remains the accuracy knob) and energy conservation;
 ``tests/test_physics_accuracy.py`` the error against an independent reference (scipy's DOP853 at rtol 1e-12) on
@@ -355,8 +358,8 @@ class Plant:
             return
         if self._held1 or self._held2:
             t0 = self.t_s
-            self._seg_ext1 = sum(d.torque_nm(t0) for d in self._held1)
-            self._seg_ext2 = sum(d.torque_nm(t0) for d in self._held2)
+            self._seg_ext1 = _held_sum(self._held1, t0)
+            self._seg_ext2 = _held_sum(self._held2, t0)
         n_fine = max(1, math.ceil(span / self._max_step - 1e-9))
         if self._lag:
             self._advance_lagged(t_end_s, span, n_fine)
@@ -488,6 +491,15 @@ class Plant:
         self.t_s = t + h
         if self.on_substep is not None:
             self.on_substep(t, h, q1, q2, w1, w2, nq1, nq2, nw1, nw2)
+
+
+def _held_sum(held: tuple[Disturbance, ...], t_s: float) -> float:
+    """The constant and step torques at ``t_s``, added left to right from 0.0: not ``sum()``, which compensates
+    its rounding from Python 3.12 on; this order is the native engine's (plant_emulator/c/engine.c) on every Python."""
+    total = 0.0
+    for d in held:
+        total += d.torque_nm(t_s)
+    return total
 
 
 def substeps_per_sample(period_s: float, max_step_s: float = DEFAULT_MAX_STEP_S) -> int:

@@ -20,6 +20,9 @@ Tachometer: a free-running tick counter at the tach clock (10 MHz) starting at 0
 sample is ``max(latest edge interval, ticks since the latest edge)`` in whole ticks, signed with the latest edge's
 direction; 0 with fewer than two edges, after a reversal, or beyond 2^23 - 1 ticks. Because both ends of an
 interval are rounded down, a reading differs from the exact interval ``dt * f_tach`` by less than one tick.
+
+``plant_emulator/c/engine.c`` is this model in C for the native drive node, operation for operation: keep the two
+in step (tests/test_native_engine.py compares them substep by substep, and whole runs).
 """
 
 from __future__ import annotations

@@ -100,9 +100,23 @@ def c_core_or_skip() -> None:
         pytest.skip(str(exc))
 
 
-@pytest.fixture(params=["python", "c"])
+def native_engine_or_skip() -> None:
+    """Skip (with the reason) where the native drive node cannot be built: no compiler, or no Python headers."""
+    from plant_emulator.ccore import CCoreUnavailable
+    from plant_emulator.engine import load_engine
+
+    try:
+        load_engine()
+    except CCoreUnavailable as exc:
+        pytest.skip(str(exc))
+
+
+@pytest.fixture(params=["python", "c", "native"])
 def drive_core(request: pytest.FixtureRequest) -> str:
-    """Each drive-node core in turn: the Python one and the C one (skipped, with the reason, without a compiler)."""
+    """Each drive-node core in turn: the Python one, the C one and the native node (C core, plant and sensors);
+    the compiled ones are skipped, with the reason, where they cannot be built."""
     if request.param == "c":
         c_core_or_skip()
+    elif request.param == "native":
+        native_engine_or_skip()
     return str(request.param)

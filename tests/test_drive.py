@@ -4,6 +4,7 @@ watchdog, STATUS, free-run pacing and slip, lockstep, the tach rule (PROTOCOL.md
 from __future__ import annotations
 
 import pytest
+from conftest import c_core_or_skip
 from emulator_fakes import ENABLE, RESET, Controller, FakeHal
 
 from firmware_proto import PROTOCOL_VERSION
@@ -26,6 +27,14 @@ from plant_emulator.sensors import JointSensor
 IDS = frame_ids(1)
 T = 10_000  # ticks per sample: 1 kHz at the 10 MHz tach clock
 WATCHDOG = 200_000  # 20 ms
+
+
+@pytest.fixture(params=["python", "c"])
+def drive_core(request: pytest.FixtureRequest) -> str:
+    """The cores alone on a fake HAL (the native node is a node: its HAL is its own plant, tests/test_native_engine.py)."""
+    if request.param == "c":
+        c_core_or_skip()
+    return str(request.param)
 
 
 def config(mode: CoreMode = CoreMode.FREE_RUN, **kw: int) -> CoreConfig:

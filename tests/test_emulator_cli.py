@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import can
@@ -57,22 +58,46 @@ def test_impossible_settings_exit_2_naming_the_option(argv: list[str], option: s
     assert option in err and "Traceback" not in err
 
 
-def test_drive_core_c_without_a_compiler_says_so_and_exits_2(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                                             capsys: pytest.CaptureFixture[str]) -> None:
+@pytest.fixture
+def no_compiler(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
+    """No cc, gcc or clang on PATH, an empty build cache, nothing loaded yet."""
+    from plant_emulator import engine
+
     monkeypatch.delenv("CC", raising=False)
-    monkeypatch.setenv("PATH", str(tmp_path))  # no cc, gcc or clang to be found
+    monkeypatch.setenv("PATH", str(tmp_path))
     monkeypatch.setenv(ccore.CACHE_ENV, str(tmp_path / "cache"))
     ccore.load_library.cache_clear()
-    try:
-        with pytest.raises(SystemExit) as exc:
-            cli.main(["-i", "virtual", "-c", str(bus_kwargs("virtual")["channel"]), "--drive-core", "c",
-                      "--mode", "lockstep", "--duration", "0.01"])
-    finally:
-        ccore.load_library.cache_clear()
+    engine.load_engine.cache_clear()
+    yield
+    ccore.load_library.cache_clear()
+    engine.load_engine.cache_clear()
+
+
+@pytest.mark.parametrize("core", ["c", "native"])
+def test_a_compiled_drive_core_without_a_compiler_says_so_and_exits_2(core: str, no_compiler: None,
+                                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["-i", "virtual", "-c", str(bus_kwargs("virtual")["channel"]), "--drive-core", core,
+                  "--mode", "lockstep", "--duration", "0.01"])
     assert exc.value.code == 2
     err = capsys.readouterr().err
-    assert "--drive-core c: no C compiler found" in err and "--drive-core python" in err
+    assert f"--drive-core {core}: no C compiler found" in err and "--drive-core python" in err
     assert "Traceback" not in err
+
+
+def test_drive_core_auto_without_a_compiler_runs_the_python_core_and_says_so(
+        tmp_path: Path, no_compiler: None, caplog: pytest.LogCaptureFixture) -> None:  # fmt: skip
+    """A fresh machine with no compiler: the default still serves (the same frames, only slower) and the
+    recording's metadata names the core that ran."""
+    from hil.rig.table import read_metadata
+
+    record = tmp_path / "truth.parquet"
+    with caplog.at_level("INFO", logger="plant_emulator.node"):
+        code = cli.main(["-i", "virtual", "-c", str(bus_kwargs("virtual")["channel"]), "--mode", "lockstep",
+                         "--duration", "0.01", "--lockstep-timeout", "0.3", "--record", str(record)])
+    assert code == 1  # nobody answered: the lockstep timeout (the point is that it ran)
+    assert read_metadata(record)["drive_core"] == "python"
+    assert "--drive-core auto: the Python core runs" in caplog.text and "no C compiler found" in caplog.text
 
 
 def test_lockstep_timeout_exits_1(tmp_path: Path) -> None:

@@ -7,7 +7,9 @@ The same run three ways (the paper's step (24), the I-SDOB, 0.3 kg payload, no f
   hands every frame straight to the emulator's own :class:`plant_emulator.node.DriveNode` parts (serve a sample,
   judge a command, switch the torque, record the truth), exactly the calls its lockstep loop makes; what the
   controller sends lands in a list. It is the floor the two others are measured against, and it gives the same
-  recordings, byte for byte, as the run over a bus (tests/test_bench.py).
+  recordings, byte for byte, as the run over a bus (tests/test_bench.py). Its drive node is the default
+  ``--drive-core auto`` (``lockstep_drive_core`` says which ran: ``native`` where it can be built); the extra key
+  ``direct_python_core`` is the same run on the Python core, so the report shows what the native node buys.
 - ``virtual``: python-can's virtual bus in one process, the drive node in a thread (:class:`NodeThread`).
 - ``udp_multicast``: two processes, the emulator child of :mod:`hil.lab` on a private port; and (an extra key)
   ``udp_multicast_one_core``: the same with both processes pinned to one core, as ``hil experiment paper`` runs
@@ -48,7 +50,7 @@ if TYPE_CHECKING:
 
 NAME = "loop"
 DESCRIPTION = "lockstep throughput at 1 kHz (simulated s per wall s): direct (no bus), virtual (one process), udp_multicast"
-WAYS: tuple[str, ...] = ("direct", "virtual", "udp_multicast", "udp_multicast_one_core")
+WAYS: tuple[str, ...] = ("direct", "virtual", "udp_multicast", "udp_multicast_one_core", "direct_python_core")
 TARGETS_RTF = {"direct": 30.0, "virtual": 10.0}
 PAYLOAD_KG = 0.3
 CONTROLLER = "isdob"
@@ -115,9 +117,9 @@ class DirectLoop(ControlLoop):
                 if data is not None:
                     node._note(core.on_command(data))
             if ended:
-                if node._pending is not None:  # the last served sample's row, as DriveNode.run writes it
-                    node._record(*node._pending)
-                    node._pending = None
+                pending = node._take_pending()  # the last served sample's row, as DriveNode.run writes it
+                if pending is not None:
+                    node._record(*pending)
                 return
             if not frames and not commands:
                 raise RuntimeError(f"direct lockstep stalled at sample {core.sample}: nothing sent either way")
@@ -147,13 +149,13 @@ def _config(cal: RigCalibration, duration_s: float) -> LoopConfig:
     return LoopConfig(cal, StepReference(), mode=Mode.LOCKSTEP, duration_s=duration_s)
 
 
-def _node(bus: Any, cal: RigCalibration, duration_s: float, truth: Any = None) -> DriveNode:
-    from plant_emulator.node import DriveNode, NodeConfig
+def _node(bus: Any, cal: RigCalibration, duration_s: float, truth: Any = None, drive_core: str = "auto") -> DriveNode:
+    from plant_emulator.node import CoreKind, DriveNode, NodeConfig
     from plant_emulator.physics import NO_FRICTION, PlantConfig
 
     plant = PlantConfig(payload_kg=PAYLOAD_KG, friction=NO_FRICTION)
-    return DriveNode(bus, NodeConfig(calibration=cal, mode=Mode.LOCKSTEP, plant=plant, duration_s=duration_s),
-                     recorder=truth)  # fmt: skip
+    return DriveNode(bus, NodeConfig(calibration=cal, mode=Mode.LOCKSTEP, plant=plant, duration_s=duration_s,
+                                     drive_core=CoreKind(drive_core)), recorder=truth)  # fmt: skip
 
 
 def _law(cal: RigCalibration) -> Any:
@@ -161,14 +163,14 @@ def _law(cal: RigCalibration) -> Any:
 
 
 def run_direct(duration_s: float, *, record: Path | None = None, truth: Path | None = None,
-               callbacks: Sequence[Callable[..., None]] = ()) -> RunResult:  # fmt: skip
+               callbacks: Sequence[Callable[..., None]] = (), drive_core: str = "auto") -> RunResult:  # fmt: skip
     """One direct run (no bus); ``record`` / ``truth``: the controller's and the emulator's recordings."""
     from plant_emulator.truth import TruthRecorder
 
     cal = load_calibration()
     sink = TruthRecorder(truth) if truth is not None else None
     try:
-        node = _node(None, cal, duration_s, sink)
+        node = _node(None, cal, duration_s, sink, drive_core)
         loop = DirectLoop(node, _config(cal, duration_s), _law(cal),
                           recorder=Recorder(record) if record is not None else None, callbacks=callbacks)  # fmt: skip
         return loop.run()
@@ -215,6 +217,8 @@ def run_udp(duration_s: float, tmp: Path, *, callbacks: Sequence[Callable[..., N
 
 
 def run(report: Report, quick: bool) -> None:
+    from plant_emulator.node import CoreKind, resolve_core
+
     cal = load_calibration()
     duration_s = 0.5 if quick else 2.0
     repeats = 1 if quick else 3
@@ -226,6 +230,8 @@ def run(report: Report, quick: bool) -> None:
                 span = _Span()
                 if way == "direct":
                     result = run_direct(duration_s, callbacks=[span])
+                elif way == "direct_python_core":
+                    result = run_direct(duration_s, callbacks=[span], drive_core="python")
                 elif way == "virtual":
                     result = run_virtual(duration_s, callbacks=[span])
                 elif way == "udp_multicast":
@@ -238,12 +244,16 @@ def run(report: Report, quick: bool) -> None:
                 rtf[way].append(span.rtf(cal.period_s))
     med = {w: statistics.median(v) if v else float("nan") for w, v in rtf.items()}
     report.put("lockstep_rtf", med)
+    report.put("lockstep_drive_core", str(resolve_core(CoreKind.AUTO)))
     report.put("lockstep_us_per_sample", {w: 1e6 * cal.period_s / x for w, x in med.items()})
     for way in WAYS:
         target = TARGETS_RTF.get(way)
         verdict = "" if target is None else f" (target >= {target:g}x: {'meets' if med[way] >= target else 'MISSES'})"
         report.add(NAME, f"{way}: simulated s per wall s{verdict}", med[way], "x")
         report.add(NAME, f"{way}: wall time per sample", 1e6 * cal.period_s / med[way], "us")
+    report.add(NAME, f"drive node of the default --drive-core auto: {resolve_core(CoreKind.AUTO)}", "")
+    report.add(NAME, "direct / direct_python_core (what the native node buys)", med["direct"] / med["direct_python_core"],
+               "x")
     report.add(NAME, "direct / virtual (what the bus in one process costs)", med["direct"] / med["virtual"], "x")
     report.add(NAME, "virtual / udp_multicast (what the process split costs)", med["virtual"] / med["udp_multicast"],
                "x")

@@ -65,7 +65,7 @@ from hil.viz import (
 )
 from hil.viz.ring import controller_layout
 from hil.viz.scene import scene_for
-from plant_emulator.node import CoreKind
+from plant_emulator.node import DRIVE_CORE_HELP, CoreKind
 
 DEMO_PAYLOAD_KG = 0.3
 DEMO_DURATION_S = 3.0
@@ -118,9 +118,8 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> argp
                    "see `hil run --help`), e.g. --inject rx:corrupt=0.01")
     p.add_argument("--inject-seed", type=inject_seed, default=0, metavar="N",
                    help="seed of the injected faults (default: 0)")
-    p.add_argument("--drive-core", choices=[k.value for k in CoreKind], default=CoreKind.PYTHON.value,
-                   help="the emulator's drive-node core, passed on to it: python (default) or c, the board's "
-                   "firmware_proto/c/drive_core.c, built with the system C compiler at first use")
+    p.add_argument("--drive-core", choices=[k.value for k in CoreKind], default=CoreKind.AUTO.value,
+                   help=f"passed on to the emulator: {DRIVE_CORE_HELP}")
     p.add_argument("--no-rerun", action="store_true",
                    help="no Rerun output (default: a live viewer with a display, else --out/demo.rrd)")
     add_drive_args(p, eds=False)

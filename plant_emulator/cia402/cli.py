@@ -24,7 +24,7 @@ from .node import Cia402Node
 
 log = logging.getLogger(__name__)
 
-V1_ONLY_DEFAULTS = {"node_id": None, "delay": 0.0, "watchdog_ms": 20.0, "session_seed": None, "drive_core": "python"}
+V1_ONLY_DEFAULTS = {"node_id": None, "delay": 0.0, "watchdog_ms": 20.0, "session_seed": None, "drive_core": "auto"}
 """v1 options and their defaults: given with --protocol cia402 they are an error (they mean nothing there)."""
 
 
