@@ -73,9 +73,7 @@ def load_engine() -> ModuleType:
 
 def _disturbance_terms(plant: Plant) -> tuple[Any, Any, list[float]]:
     """(sines per joint as (amp, omega), held ones per joint as (is_step, value, at_s), the step times)."""
-    import math
-
-    sines = tuple(tuple((d.value_nm, 2.0 * math.pi * d.freq_hz) for d in joint) for joint in (plant._sine1, plant._sine2))
+    sines = tuple(tuple((d.value_nm, d.omega_rad_s) for d in joint) for joint in (plant._sine1, plant._sine2))
     held = tuple(tuple((d.kind == "step", d.value_nm, d.at_s) for d in joint) for joint in (plant._held1, plant._held2))
     return sines, held, list(plant._breaks)
 
@@ -86,8 +84,6 @@ class EngineCore(SnapshotViews):
     ``node`` is the :class:`plant_emulator.node.DriveNode` around it: its Python plant and sensors give the
     constants, its ``now``, ``send``, ``random16`` and ``_record`` are the edges the engine calls.
     """
-
-    owns_plant = True
 
     def __init__(self, config: CoreConfig, node: DriveNode) -> None:
         self.config = config

@@ -111,12 +111,17 @@ class Disturbance:
     at_s: float = 0.0  # step time
     freq_hz: float = 0.0  # sine frequency
 
+    @property
+    def omega_rad_s(self) -> float:
+        """A sine's angular frequency 2 pi f: ``torque_nm`` is ``value * sin(omega * t)`` in this order."""
+        return 2.0 * math.pi * self.freq_hz
+
     def torque_nm(self, t_s: float) -> float:
         if self.kind == "const":
             return self.value_nm
         if self.kind == "step":
             return self.value_nm if t_s >= self.at_s else 0.0
-        return self.value_nm * math.sin(2.0 * math.pi * self.freq_hz * t_s)
+        return self.value_nm * math.sin(self.omega_rad_s * t_s)
 
     def spec(self) -> str:
         if self.kind == "const":
@@ -216,8 +221,8 @@ def make_accel(
     c1, c2 = f1.coulomb_nm, f2.coulomb_nm
     e1, e2 = f1.v_eps_rad_s, f2.v_eps_rad_s
     # value * sin((2 pi f) t), multiplied in the order Disturbance.torque_nm multiplies
-    s1 = tuple((d.value_nm, 2.0 * math.pi * d.freq_hz) for d in sines[0])
-    s2 = tuple((d.value_nm, 2.0 * math.pi * d.freq_hz) for d in sines[1])
+    s1 = tuple((d.value_nm, d.omega_rad_s) for d in sines[0])
+    s2 = tuple((d.value_nm, d.omega_rad_s) for d in sines[1])
     cos, sin, tanh = math.cos, math.sin, math.tanh
 
     def accel(t: float, q1: float, q2: float, w1: float, w2: float,
