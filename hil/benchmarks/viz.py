@@ -218,15 +218,17 @@ def _real_loop_once(duration_s: float, with_rerun: bool, tmp: Path) -> tuple[flo
     return s.latency_median_us, s.latency_p99_us, s.samples
 
 
-RERUN_PAIRS = 5
-"""Alternating (without, with) pairs: the schema's ``rerun_p99_ratio`` is the median of their p99 ratios."""
+RERUN_PAIRS = 15
+"""Alternating (without, with) pairs: the schema's ``rerun_p99_ratio`` is the median of their p99 ratios. A pair's
+ratio on this VM ranges 0.3-2.8 (the p99 of a 3 s lockstep run is a handful of samples); the median of 5 pairs still
+moved 0.7-1.7 between runs (18 runs, 2026-12-16), so the figure takes 15 (``--quick``: 5)."""
 
 
 def _real_loop(report: Report, quick: bool, tmp: Path) -> None:
     """Alternating runs with and without the logger, so both conditions see the same machine load; the figure is
     the median over the pairs of (p99 with / p99 without), ``rerun_p99_ratio`` in the schema."""
     duration_s = 1.0 if quick else 3.0
-    pairs = RERUN_PAIRS
+    pairs = 5 if quick else RERUN_PAIRS
     p50 = {False: [], True: []}  # type: dict[bool, list[float]]
     p99 = {False: [], True: []}  # type: dict[bool, list[float]]
     ratios: list[float] = []
