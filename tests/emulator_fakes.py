@@ -103,6 +103,21 @@ class Controller:
                            is_extended_id=False)
 
 
+def on_each_sample(bus: ScriptedBus, ctl: Controller, handle: Callable[[int, can.Message, int], None]) -> None:
+    """Make ``bus``'s responder a controller: it learns the session from STATUS and calls ``handle(n, j2, now)`` at
+    the n-th FEEDBACK_J2 (the end of a served sample), which may schedule an answer or move the clock."""
+    n = [0]
+
+    def respond(msg: can.Message, now: int) -> None:
+        ctl.observe(msg)
+        if msg.arbitration_id != ctl.ids.feedback_j2:
+            return
+        n[0] += 1
+        handle(n[0], msg, now)
+
+    bus.responder = respond
+
+
 def feedback_of(msg: can.Message) -> tuple[int, int, int]:
     return tuple(decode_feedback(msg.data))  # type: ignore[return-value]
 

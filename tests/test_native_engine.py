@@ -19,7 +19,7 @@ from typing import Any
 import can
 import pytest
 from conftest import native_engine_or_skip
-from emulator_fakes import ENABLE, RESET, Controller, FakeClock, ScriptedBus
+from emulator_fakes import ENABLE, RESET, Controller, FakeClock, ScriptedBus, on_each_sample
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -75,57 +75,57 @@ def _codes(rng: random.Random) -> Callable[[], tuple[int, int]]:
     return next_codes
 
 
-def _lockstep(core: str, plant: PlantConfig, delay_s: float, samples: int, seed: int,
-              rows: Rows | None = None) -> dict[str, Any]:  # fmt: skip
-    rng = random.Random(seed)
-    codes = _codes(rng)
+Answer = Callable[[int, int, FakeClock], "tuple[int, int, int] | None"]
+"""The scripted controller's decision at the n-th FEEDBACK_J2 seen at ``now``: (arrival ns, dac1, dac2), or None
+to leave that sample unanswered; it may move the clock (a pause of the whole machine)."""
+
+
+def _scripted(config: NodeConfig, answer: Answer, rows: Rows | None = None) -> dict[str, Any]:
+    """A node on a fake clock and bus, every sample answered as ``answer`` says (a fault reset at sequence 0)."""
     clock = FakeClock()
     ctl = Controller()
     bus = ScriptedBus(clock)
 
-    served = [0]
+    def handle(n: int, msg: can.Message, now: int) -> None:
+        plan = answer(n, now, clock)
+        if plan is not None:
+            at, c1, c2 = plan
+            seq = msg.data[7]
+            bus.schedule(at, ctl.msg(c1, c2, seq, ENABLE | (RESET if seq == 0 else 0)))
 
-    def respond(msg: can.Message, now: int) -> None:
-        ctl.observe(msg)
-        if msg.arbitration_id != IDS.feedback_j2:
-            return
-        seq = msg.data[7]
-        served[0] += 1
-        last = served[0] > samples  # samples 0..samples: the last one is answered with a disable
-        c1, c2 = (0, 0) if last else codes()
-        bus.schedule(now + rng.randint(5_000, 400_000), ctl.msg(c1, c2, seq, ENABLE | (RESET if seq == 0 else 0)))
+    on_each_sample(bus, ctl, handle)
+    return _run(bus, clock, config, rows)
 
-    bus.responder = respond
-    return _run(bus, clock, NodeConfig(mode=Mode.LOCKSTEP, delay_s=delay_s, duration_s=samples * T, plant=plant,
-                                       drive_core=CoreKind(core), session_seed=seed), rows)  # fmt: skip
+
+def _lockstep(core: str, plant: PlantConfig, delay_s: float, samples: int, seed: int,
+              rows: Rows | None = None) -> dict[str, Any]:  # fmt: skip
+    rng = random.Random(seed)
+    codes = _codes(rng)
+
+    def answer(n: int, now: int, clock: FakeClock) -> tuple[int, int, int]:
+        c1, c2 = (0, 0) if n > samples else codes()  # samples 0..samples: the last one is answered with a disable
+        return now + rng.randint(5_000, 400_000), c1, c2
+
+    return _scripted(NodeConfig(mode=Mode.LOCKSTEP, delay_s=delay_s, duration_s=samples * T, plant=plant,
+                                drive_core=CoreKind(core), session_seed=seed), answer, rows)  # fmt: skip
 
 
 def _free_run(core: str, plant: PlantConfig, duration_s: float, seed: int) -> dict[str, Any]:
     rng = random.Random(seed)
     codes = _codes(rng)
-    clock = FakeClock()
-    ctl = Controller()
-    bus = ScriptedBus(clock)
-    n = [0]
 
-    def respond(msg: can.Message, now: int) -> None:
-        ctl.observe(msg)
-        if msg.arbitration_id != IDS.feedback_j2:
-            return
-        n[0] += 1
-        if n[0] % 97 == 0:
+    def answer(n: int, now: int, clock: FakeClock) -> tuple[int, int, int] | None:
+        if n % 97 == 0:
             clock.advance_ns(rng.randint(20_000_000, 75_000_000))  # the whole machine stops (the VM's pauses)
             now = clock.now_ns
-        if n[0] % 41 == 0:
-            return  # a sample left unanswered
+        if n % 41 == 0:
+            return None  # a sample left unanswered
         c1, c2 = codes()
         late = rng.random() < 0.1
-        latency = rng.randint(600_000, 3_000_000) if late else rng.randint(50_000, 400_000)
-        bus.schedule(now + latency, ctl.msg(c1, c2, msg.data[7], ENABLE | (RESET if n[0] == 1 else 0)))
+        return now + (rng.randint(600_000, 3_000_000) if late else rng.randint(50_000, 400_000)), c1, c2
 
-    bus.responder = respond
-    return _run(bus, clock, NodeConfig(duration_s=duration_s, plant=plant, drive_core=CoreKind(core),
-                                       session_seed=seed), None)  # fmt: skip
+    return _scripted(NodeConfig(duration_s=duration_s, plant=plant, drive_core=CoreKind(core), session_seed=seed),
+                     answer)
 
 
 def _run(bus: ScriptedBus, clock: FakeClock, config: NodeConfig, rows: Rows | None) -> dict[str, Any]:

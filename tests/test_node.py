@@ -9,7 +9,7 @@ from pathlib import Path
 import can
 import pytest
 from conftest import bus_kwargs
-from emulator_fakes import ENABLE, RESET, Controller, FakeClock, ScriptedBus
+from emulator_fakes import ENABLE, RESET, Controller, FakeClock, ScriptedBus, on_each_sample
 
 from firmware_proto.calibration import load_calibration
 from firmware_proto.frames import DriveState, Fault, decode_feedback, decode_status
@@ -53,21 +53,16 @@ def answering(until_seq_count: int, dac=(200, 20), latency_ns: int = 200_000, pa
     ctl = Controller()
 
     def factory(bus: ScriptedBus):  # type: ignore[no-untyped-def]
-        n = [0]
-
-        def respond(msg: can.Message, now: int) -> None:
-            ctl.observe(msg)
-            if msg.arbitration_id != IDS.feedback_j2:
-                return
-            n[0] += 1
-            if pause_at is not None and n[0] == pause_at:
+        def handle(n: int, msg: can.Message, now: int) -> None:
+            if pause_at is not None and n == pause_at:
                 bus.clock.advance_ns(pause_ns)  # the whole machine stops: both sides resume later
                 now = bus.clock.now_ns
-            if n[0] <= until_seq_count:
-                flags = ENABLE | (RESET if n[0] == 1 else 0)
+            if n <= until_seq_count:
+                flags = ENABLE | (RESET if n == 1 else 0)
                 bus.schedule(now + latency_ns, ctl.msg(dac[0], dac[1], msg.data[7], flags))
 
-        return respond
+        on_each_sample(bus, ctl, handle)
+        return bus.responder
 
     return factory
 

@@ -517,18 +517,23 @@ static void board_advance(Engine *e, double t_s) {
     plant_advance(&e->plant, &e->sensors, t_s);
 }
 
-static uint32_t hal_now(void *ctx) {
-    Engine *e = ctx;
+/* node.now() / node.random16(): an int, masked to 64 bits; 0 once a callback of this call has failed. */
+static unsigned long long call_for_int(Engine *e, PyObject *fn) {
     if (e->failed) return 0;
-    PyObject *r = PyObject_CallNoArgs(e->now);
+    PyObject *r = PyObject_CallNoArgs(fn);
     if (r == NULL) {
         keep_error(e);
         return 0;
     }
-    uint32_t v = (uint32_t)PyLong_AsUnsignedLongLongMask(r);
+    unsigned long long v = PyLong_AsUnsignedLongLongMask(r);
     Py_DECREF(r);
     if (PyErr_Occurred()) keep_error(e);
     return v;
+}
+
+static uint32_t hal_now(void *ctx) {
+    Engine *e = ctx;
+    return (uint32_t)call_for_int(e, e->now);
 }
 
 static void hal_capture(void *ctx, uint32_t sample, uint32_t offset, dn_capture *out) {
@@ -573,16 +578,7 @@ static void hal_send(void *ctx, uint16_t can_id, const uint8_t data[8]) {
 
 static uint16_t hal_random16(void *ctx) {
     Engine *e = ctx;
-    if (e->failed) return 0;
-    PyObject *r = PyObject_CallNoArgs(e->random16);
-    if (r == NULL) {
-        keep_error(e);
-        return 0;
-    }
-    uint16_t v = (uint16_t)PyLong_AsUnsignedLongLongMask(r);
-    Py_DECREF(r);
-    if (PyErr_Occurred()) keep_error(e);
-    return v;
+    return (uint16_t)call_for_int(e, e->random16);
 }
 
 /* The end of an entry point: the first exception a callback raised, or the events. */
@@ -599,66 +595,48 @@ static PyObject *finish(Engine *e, long events) {
 /* ---------------------------------------------------------------------------------------------------------- */
 /* the Python type                                                                                              */
 
-static int read_pairs(PyObject *seq, double out[][2], int *n, const char *what) {
+/* `seq` as a fast sequence of at most `max` items, or NULL with the error set (naming `what`). */
+static PyObject *bounded_items(PyObject *seq, Py_ssize_t max, const char *what) {
     PyObject *fast = PySequence_Fast(seq, what);
+    if (fast != NULL && PySequence_Fast_GET_SIZE(fast) > max) {
+        PyErr_Format(PyExc_ValueError, "%s: at most %zd, got %zd", what, max, PySequence_Fast_GET_SIZE(fast));
+        Py_CLEAR(fast);
+    }
+    return fast;
+}
+
+static int read_pairs(PyObject *seq, double out[][2], int *n, const char *what) {
+    PyObject *fast = bounded_items(seq, MAX_DIST, what);
     if (fast == NULL) return -1;
-    Py_ssize_t len = PySequence_Fast_GET_SIZE(fast);
-    if (len > MAX_DIST) {
-        Py_DECREF(fast);
-        PyErr_Format(PyExc_ValueError, "%s: at most %d, got %zd", what, MAX_DIST, len);
-        return -1;
-    }
-    for (Py_ssize_t i = 0; i < len; i++) {
-        if (!PyArg_ParseTuple(PySequence_Fast_GET_ITEM(fast, i), "dd", &out[i][0], &out[i][1])) {
-            Py_DECREF(fast);
-            return -1;
-        }
-    }
-    *n = (int)len;
+    Py_ssize_t len = PySequence_Fast_GET_SIZE(fast), i = 0;
+    while (i < len && PyArg_ParseTuple(PySequence_Fast_GET_ITEM(fast, i), "dd", &out[i][0], &out[i][1])) i++;
     Py_DECREF(fast);
-    return 0;
+    *n = (int)len;
+    return i == len ? 0 : -1;
 }
 
 static int read_held(PyObject *seq, held_dist *out, int *n, const char *what) {
-    PyObject *fast = PySequence_Fast(seq, what);
+    PyObject *fast = bounded_items(seq, MAX_DIST, what);
     if (fast == NULL) return -1;
-    Py_ssize_t len = PySequence_Fast_GET_SIZE(fast);
-    if (len > MAX_DIST) {
-        Py_DECREF(fast);
-        PyErr_Format(PyExc_ValueError, "%s: at most %d, got %zd", what, MAX_DIST, len);
-        return -1;
-    }
-    for (Py_ssize_t i = 0; i < len; i++) {
-        if (!PyArg_ParseTuple(PySequence_Fast_GET_ITEM(fast, i), "pdd", &out[i].step, &out[i].value,
-                              &out[i].at_s)) {
-            Py_DECREF(fast);
-            return -1;
-        }
-    }
-    *n = (int)len;
+    Py_ssize_t len = PySequence_Fast_GET_SIZE(fast), i = 0;
+    while (i < len && PyArg_ParseTuple(PySequence_Fast_GET_ITEM(fast, i), "pdd", &out[i].step, &out[i].value,
+                                       &out[i].at_s))
+        i++;
     Py_DECREF(fast);
-    return 0;
+    *n = (int)len;
+    return i == len ? 0 : -1;
 }
 
 static int read_breaks(PyObject *seq, plant *p) {
-    PyObject *fast = PySequence_Fast(seq, "breaks");
+    PyObject *fast = bounded_items(seq, MAX_BREAKS, "step times of the step disturbances");
     if (fast == NULL) return -1;
-    Py_ssize_t len = PySequence_Fast_GET_SIZE(fast);
-    if (len > MAX_BREAKS) {
-        Py_DECREF(fast);
-        PyErr_Format(PyExc_ValueError, "step disturbances: at most %d step times, got %zd", MAX_BREAKS, len);
-        return -1;
-    }
-    for (Py_ssize_t i = 0; i < len; i++) {
-        p->breaks[i] = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(fast, i));
-        if (PyErr_Occurred()) {
-            Py_DECREF(fast);
-            return -1;
-        }
-    }
-    p->n_breaks = (int)len;
+    Py_ssize_t len = PySequence_Fast_GET_SIZE(fast), i = 0;
+    while (i < len && !((p->breaks[i] = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(fast, i))) == -1.0 &&
+                        PyErr_Occurred()))
+        i++;
     Py_DECREF(fast);
-    return 0;
+    p->n_breaks = (int)len;
+    return i == len ? 0 : -1;
 }
 
 /*
